@@ -481,7 +481,7 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
         correlation=correlation,
         ber=ber,
         p_false_positive=p_value,
-        evidence={"p_bits": p_bits, "p_slots": p_slots, "z": z},
+        evidence={"p_bits": p_bits, "p_slots": p_slots, "z": z, **extraction.findings},
         threshold=threshold,
         message=decoded_message,
         message_ok=message_ok,

@@ -27,9 +27,9 @@ from typing import Callable
 
 import numpy as np
 import pymeshlab
-import scipy.sparse
 
 from .errors import MeshmarkError, ParameterError
+from .smoothing import umbrella
 
 __all__ = ["ATTACKS", "Attack", "register", "get", "apply", "parse"]
 
@@ -315,23 +315,6 @@ def _edges(faces, n):
     return np.stack(np.divmod(keys, base), axis=1), edge_of, counts
 
 
-def _umbrella(n, faces):
-    """Sparse (n, n) operator giving each vertex the mean of its neighbours (uniform weights).
-
-    A vertex without neighbours maps to itself, so the Laplacian leaves it in place.
-    """
-    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    edges = edges[edges[:, 0] != edges[:, 1]]  # degenerate faces must not add self-loops
-    rows = np.concatenate([edges[:, 0], edges[:, 1]])
-    cols = np.concatenate([edges[:, 1], edges[:, 0]])
-    adjacency = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    adjacency.data[:] = 1.0  # an edge shared by several faces counts once
-    degree = np.asarray(adjacency.sum(axis=1)).ravel()
-    isolated = degree == 0
-    inverse = np.where(isolated, 0.0, 1.0 / np.maximum(degree, 1))
-    return (scipy.sparse.diags(inverse) @ adjacency + scipy.sparse.diags(isolated.astype(float))).tocsr()
-
-
 def _meshlab(vertices, faces, filter_name, **arguments):
     """Run one pymeshlab filter on the mesh and read the result back as float64 / int64."""
     meshset = pymeshlab.MeshSet()
@@ -408,9 +391,9 @@ def smooth(vertices, faces, *, rng, iterations, lam):
     vertices, faces = _mesh(vertices, faces)
     iterations = _check_range("iterations", iterations, 0, 10000, integer=True)
     lam = _check_range("lam", lam, 0, 1, low_open=True)
-    umbrella = _umbrella(len(vertices), faces)
+    walk = umbrella(len(vertices), faces)
     for _ in range(iterations):
-        vertices = vertices + lam * (umbrella @ vertices - vertices)
+        vertices = vertices + lam * (walk @ vertices - vertices)
     return vertices, faces
 
 
@@ -433,10 +416,10 @@ def taubin(vertices, faces, *, rng, iterations, lam, mu):
     mu = _check_range("mu", mu, -1, 0)
     if mu == 0:
         raise ParameterError("mu must be in [-1, 0), got 0")
-    umbrella = _umbrella(len(vertices), faces)
+    walk = umbrella(len(vertices), faces)
     for _ in range(iterations):
-        vertices = vertices + lam * (umbrella @ vertices - vertices)
-        vertices = vertices + mu * (umbrella @ vertices - vertices)
+        vertices = vertices + lam * (walk @ vertices - vertices)
+        vertices = vertices + mu * (walk @ vertices - vertices)
     return vertices, faces
 
 
@@ -552,11 +535,11 @@ def _sqrt3(vertices, faces):
     # Relax old vertices that lie only on flippable (interior, manifold) edges.
     fixed = np.zeros(n, dtype=bool)
     fixed[keys[np.setdiff1d(np.arange(len(keys)), flipped_edges)].ravel()] = True
-    umbrella = _umbrella(n, faces)
-    valence = np.diff(umbrella.indptr)
+    walk = umbrella(n, faces)
+    valence = np.diff(walk.indptr)
     alpha = np.where(valence > 0, (4 - 2 * np.cos(2 * np.pi / np.maximum(valence, 1))) / 9, 0.0)
     alpha[fixed] = 0.0
-    relaxed = (1 - alpha)[:, None] * vertices + alpha[:, None] * (umbrella @ vertices)
+    relaxed = (1 - alpha)[:, None] * vertices + alpha[:, None] * (walk @ vertices)
 
     # A flipped edge a->b (face with centroid c1 on its left, c2 on its right) becomes the
     # triangles (a, c2, c1) and (c2, b, c1), which keep the orientation of the faces.

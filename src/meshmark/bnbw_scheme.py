@@ -30,6 +30,7 @@ from . import bnbw
 from .errors import ParameterError
 from .resample import Surface
 from .schemes import Embedding, Extraction, Scheme, register
+from .smoothing import cancel_smoothing
 
 MODES = ("additive", "paper")
 LAYOUTS = ("angle", "area")
@@ -177,6 +178,8 @@ class Resampled:
     gone: np.ndarray  # readable vertices whose ray meets no suspect surface
     details: np.ndarray  # level-L details of the believable deviations, pooled over sections
     timing: dict
+    # Share of the suspect's change a smoothing of the original explains, when it was taken out.
+    smoothing_explained: float | None = None
 
 
 def _check_int(name, value, low, high):
@@ -369,6 +372,8 @@ class BNBWScheme(Scheme):
         sample = self.resample(suspect_vertices, suspect_faces, layout, params)
         extraction = self.decode(layout, sample, key, n_bits, params, expected_bits)
         extraction.timing = {"prepare": prepared, **sample.timing, **extraction.timing}
+        if sample.smoothing_explained is not None:
+            extraction.findings["smoothing_explained"] = sample.smoothing_explained
         return extraction
 
     def resample(self, suspect_vertices, suspect_faces, layout, params, readable=None):
@@ -376,6 +381,13 @@ class BNBWScheme(Scheme):
         vertex's ray, and which vertices give evidence. Decode it with as many keys as wanted."""
         started = time.perf_counter()
         readable = readable_vertices(layout) if readable is None else readable
+        same_connectivity = len(suspect_vertices) == layout.n and np.array_equal(np.asarray(suspect_faces), layout.faces)
+        smoothing = None
+        if same_connectivity:
+            # A smoothed copy moves the original far more than the mark; take that out first.
+            smoothing = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces)
+            suspect_vertices = smoothing.vertices
+        smoothed = time.perf_counter()
         surface = Surface(suspect_vertices, suspect_faces, origin=layout.centre)
         # Only readable vertices can give evidence, so only their rays are cast.
         read = np.flatnonzero(readable)
@@ -383,7 +395,7 @@ class BNBWScheme(Scheme):
         accept = max(2.0 * params.get("peak", 0.0), 1e-5) * layout.diagonal
         targets = layout.vertices[read]
         distance = np.full(len(read), np.nan)
-        if np.array_equal(np.asarray(suspect_faces), layout.faces):
+        if same_connectivity:
             # Same connectivity: each ray meets the fan of its own vertex, found exactly.
             distance = surface.fan_hits(layout.centre, targets, read)
         retry = ~(np.abs(distance - layout.rho[read]) <= accept)
@@ -411,7 +423,8 @@ class BNBWScheme(Scheme):
             valid=valid,
             gone=readable & ~np.isfinite(deviation),
             details=layout.details(change),
-            timing={"resample": time.perf_counter() - started},
+            timing={"smoothing": smoothed - started, "resample": time.perf_counter() - smoothed},
+            smoothing_explained=smoothing.explained if smoothing is not None and smoothing.applied else None,
         )
 
     def decode(self, layout, sample, key, n_bits, params, expected_bits=None):

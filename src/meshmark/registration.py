@@ -244,6 +244,8 @@ def register(
     if not isinstance(tolerance, (int, float, np.number)) or not (np.isfinite(tolerance) and tolerance > 0):
         raise ParameterError(f"tolerance must be a positive number, got {tolerance!r}")
     rng = np.random.default_rng(0 if rng is None else rng)
+    if suspect_faces is not None and len(suspect) == len(original) and np.array_equal(suspect_faces, original_faces):
+        return _by_correspondence(suspect, original)
 
     target = _Target(original, original_faces, rng)
     fine = suspect[_subsample(len(suspect), _FINE_POINTS, rng)]
@@ -437,6 +439,26 @@ def _rotations_from_vectors(omegas):
     kx -= kx.transpose(0, 2, 1)
     sin, cos = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
     return np.eye(3) + sin * kx + (1.0 - cos) * kx @ kx
+
+
+def _by_correspondence(suspect, original):
+    """Register a suspect that keeps the original's connectivity by its vertex pairs.
+
+    Row i of both is the same vertex, so a closed-form fit on the pairs is exact and needs no
+    search; ICP could slide along a symmetry of the shape (a smoothed, shrunken sphere turned
+    by 0.7 degrees). Pairs far beyond the median (an edited region) are left out of a second fit.
+    """
+    diagonal = float(np.linalg.norm(np.ptp(original, axis=0)))
+    if np.array_equal(suspect, original):
+        return Registration(Similarity.identity(), 0.0, 1.0, 0, 1)
+    transform = _umeyama(suspect, original)
+    residual = np.linalg.norm(transform.apply(suspect) - original, axis=1)
+    inside = residual <= max(_TRIM_FACTOR * np.median(residual), 1e-12 * diagonal)
+    if inside.sum() >= 3 and not inside.all():
+        transform = _umeyama(suspect[inside], original[inside])
+        residual = np.linalg.norm(transform.apply(suspect) - original, axis=1)
+    rms = float(np.sqrt(np.mean(residual[inside] ** 2)) / diagonal) if diagonal > 0 else 0.0
+    return Registration(transform, rms, float(np.mean(inside)), 1, 1)
 
 
 def _umeyama(source, target):

@@ -63,6 +63,10 @@ class Extraction:
         expected bits were given.
     timing : dict
         Seconds spent per stage.
+    findings : dict
+        What the scheme learned about the suspect on the way, for the report (for ``bnbw``:
+        ``smoothing_explained``, the share of the suspect's change that a smoothing of the
+        original explains, when it was taken out before decoding).
     """
 
     scores: np.ndarray
@@ -72,6 +76,7 @@ class Extraction:
     sections: list
     terms: np.ndarray | None = None
     timing: dict = field(default_factory=dict)
+    findings: dict = field(default_factory=dict)
 
     @property
     def bits(self):

@@ -1,0 +1,184 @@
+"""Linear smoothing on a triangle mesh, and the detector's answer to it.
+
+Laplacian, Taubin and most other smoothing filters move every vertex by a fixed linear
+combination of its neighbours, the same for x, y and z. A smoothed copy of a watermarked mesh is
+then ``p(M) (original + watermark) = p(M) original + p(M) watermark`` for some polynomial ``p`` in
+a mesh operator ``M``. Smoothing moves the original itself by far more than the watermark (about
+ten times after 50 Laplacian iterations at the benchmark's lambda of 0.03); that change, not the
+loss of watermark energy, is what drowns the watermark. The detector has the original, so it can
+compute ``p(M) original`` for many filters, fit the suspect by a combination of them, and subtract
+the fit: what is left is ``p(M) watermark`` plus a small fitting error.
+
+The fit uses powers of two lazy random walks (uniform and cotangent weights), which span the
+polynomial filters of both weightings up to a high degree. It uses only the original and the
+suspect, never the key, so it changes no false-positive probability: the chips stay independent
+of whatever the fit leaves.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+
+# Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
+# about 1,000 Laplacian iterations at lambda 0.03; denser low powers follow light smoothing.
+POWERS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
+# A suspect is treated as smoothed only if one step of either walk explains this share of its
+# deviation from the original (noise, quantisation and the watermark itself explain ~0).
+GATE_SHARE = 0.01
+# ... and the whole fit this share: otherwise the suspect is left as it is.
+MIN_EXPLAINED = 0.1
+# The least-squares fit needs no more rows than this many vertices (a deterministic stride).
+FIT_VERTICES = 200_000
+
+
+def umbrella(n, faces):
+    """Sparse (n, n) operator giving each vertex the mean of its neighbours (uniform weights).
+
+    A vertex without neighbours maps to itself, so the Laplacian leaves it in place.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> walk = umbrella(3, np.array([[0, 1, 2]]))
+    >>> walk @ np.array([0.0, 3.0, 6.0])
+    array([4.5, 3. , 1.5])
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    edges = edges[edges[:, 0] != edges[:, 1]]  # degenerate faces must not add self-loops
+    rows = np.concatenate([edges[:, 0], edges[:, 1]])
+    cols = np.concatenate([edges[:, 1], edges[:, 0]])
+    adjacency = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    adjacency.data[:] = 1.0  # an edge shared by several faces counts once
+    return _row_normalised(adjacency)
+
+
+def cotangent(vertices, faces):
+    """Sparse (n, n) operator giving each vertex the cotangent-weighted mean of its neighbours.
+
+    Negative weights (opposite angles summing past 180 degrees) are clipped to zero, so the
+    operator stays an averaging one; vertices without a positive weight map to themselves.
+    """
+    vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    rows, cols, weights = [], [], []
+    for corner in range(3):
+        i, j, k = faces[:, corner], faces[:, (corner + 1) % 3], faces[:, (corner + 2) % 3]
+        a, b = vertices[i] - vertices[k], vertices[j] - vertices[k]
+        sine = np.linalg.norm(np.cross(a, b), axis=1)
+        cot = np.einsum("ij,ij->i", a, b) / np.where(sine > 0, sine, np.inf)  # the angle at k faces edge ij
+        rows += [i, j]
+        cols += [j, i]
+        weights += [cot, cot]
+    weights = np.maximum(np.concatenate(weights), 0.0)
+    matrix = scipy.sparse.csr_matrix((weights, (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    return _row_normalised(matrix)
+
+
+def _row_normalised(matrix):
+    degree = np.asarray(matrix.sum(axis=1)).ravel()
+    isolated = ~(degree > 0)
+    inverse = np.where(isolated, 0.0, 1.0 / np.where(isolated, 1.0, degree))
+    return (scipy.sparse.diags(inverse) @ matrix + scipy.sparse.diags(isolated.astype(float))).tocsr()
+
+
+@dataclass
+class Cancellation:
+    """What :func:`cancel_smoothing` did.
+
+    ``vertices`` is the suspect with the fitted smoothing of the original taken out (the suspect
+    itself when ``applied`` is False); ``explained`` is the share of the suspect's squared
+    deviation from the original that the fit explains.
+    """
+
+    vertices: np.ndarray
+    applied: bool
+    explained: float
+
+
+def cancel_smoothing(suspect, original, faces):
+    """Take the smoothing of the original out of a suspect that shares its connectivity.
+
+    Parameters
+    ----------
+    suspect, original : (n, 3) float arrays
+        The suspect, registered into the original's frame, and the original; row i of both is
+        the same vertex.
+    faces : (m, 3) int array
+        The connectivity both share.
+
+    Returns
+    -------
+    Cancellation
+        ``original + (suspect - fit)`` where the fit is the least-squares combination of the
+        original, its smoothings and a translation; unchanged unless the suspect looks smoothed.
+
+    Examples
+    --------
+    >>> import numpy as np, trimesh
+    >>> sphere = trimesh.creation.icosphere(subdivisions=3)
+    >>> original = sphere.vertices * (1 + 0.05 * np.sin(7 * sphere.vertices[:, :1]))
+    >>> mark = 1e-4 * np.random.default_rng(0).choice([-1.0, 1.0], size=(len(original), 1)) * original
+    >>> walk = umbrella(len(original), sphere.faces)
+    >>> smoothed = original + mark
+    >>> for _ in range(50):
+    ...     smoothed = smoothed + 0.03 * (walk @ smoothed - smoothed)
+    >>> result = cancel_smoothing(smoothed, original, sphere.faces)
+    >>> result.applied, result.explained > 0.9
+    (True, True)
+    """
+    suspect = np.asarray(suspect, dtype=float)
+    original = np.asarray(original, dtype=float)
+    deviation = suspect - original
+    total = float(np.sum(deviation**2))
+    unchanged = Cancellation(suspect, False, 0.0)
+    if not total > 0 or len(faces) == 0:
+        return unchanged
+    walks = [_lazy(umbrella(len(original), faces)), _lazy(cotangent(original, faces))]
+    first_steps = [walk @ original - original for walk in walks]
+    if _explained(deviation, first_steps) < GATE_SHARE:
+        return unchanged
+    # Differences from the original are small, so float32 keeps them to ~1e-7 of their size
+    # (far below the watermark) at half the memory of a million-vertex fit.
+    templates = []
+    for walk in walks:
+        power, smoothed = 0, original
+        for target in POWERS:
+            while power < target:
+                smoothed, power = walk @ smoothed, power + 1
+            templates.append((smoothed - original).astype(np.float32))
+    rows = np.arange(0, len(original), max(1, -(-len(original) // FIT_VERTICES)))
+    columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis) for axis in range(3)]
+    design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
+    coefficients, *_ = np.linalg.lstsq(design, suspect[rows].ravel(), rcond=None)
+    # fit - original, on every vertex
+    change = (coefficients[0] - 1.0) * original + coefficients[-3:]
+    for weight, template in zip(coefficients[1:-3], templates):
+        change += weight * template
+    residual = deviation - change
+    explained = 1.0 - float(np.sum(residual**2)) / total
+    if explained < MIN_EXPLAINED:
+        return Cancellation(suspect, False, explained)
+    return Cancellation(original + residual, True, explained)
+
+
+def _lazy(walk):
+    """(I + walk) / 2: the same smoothing family with a spectrum in [0, 1], so powers decay
+    instead of oscillating."""
+    return (0.5 * (scipy.sparse.identity(walk.shape[0], format="csr") + walk)).tocsr()
+
+
+def _unit_translation(n, axis):
+    column = np.zeros((n, 3))
+    column[:, axis] = 1.0
+    return column
+
+
+def _explained(deviation, templates):
+    design = np.stack([t.ravel() for t in templates], axis=1)
+    coefficients, *_ = np.linalg.lstsq(design, deviation.ravel(), rcond=None)
+    residual = deviation.ravel() - design @ coefficients
+    return 1.0 - float(residual @ residual) / float(deviation.ravel() @ deviation.ravel())

@@ -1,0 +1,65 @@
+"""Smoothing cancellation: a smoothed copy of a watermarked mesh still decodes, an unsmoothed
+suspect is left exactly as it is, and an unmarked smoothed copy is still not detected."""
+import numpy as np
+import pytest
+import trimesh
+
+import meshmark
+from meshmark import attacks
+from meshmark.smoothing import cancel_smoothing, cotangent, umbrella
+
+KEY = "smoothing tests key"
+
+
+@pytest.fixture(scope="module")
+def bumpy():
+    """A 10,242-vertex sphere with relief at several scales, like a scanned object."""
+    sphere = trimesh.creation.icosphere(subdivisions=5)
+    v = sphere.vertices
+    rng = np.random.default_rng(3)
+    relief = 0.08 * np.sin(5 * v[:, 0]) * np.cos(4 * v[:, 1]) + 0.004 * rng.standard_normal(len(v))
+    return v * (1 + relief)[:, None], np.asarray(sphere.faces)
+
+
+@pytest.fixture(scope="module")
+def marked(bumpy):
+    return meshmark.embed(bumpy, KEY, bits=16)
+
+
+def test_walks_average_neighbours_and_keep_constants(bumpy):
+    vertices, faces = bumpy
+    for walk in (umbrella(len(vertices), faces), cotangent(vertices, faces)):
+        assert np.allclose(walk @ np.ones(len(vertices)), 1.0)
+        assert walk.min() >= 0.0
+
+
+@pytest.mark.parametrize("spec", ["smooth:iterations=50,lam=0.03", "taubin:iterations=10"])
+def test_a_smoothed_watermarked_copy_decodes(bumpy, marked, spec):
+    vertices, faces = attacks.apply(spec, marked.vertices, bumpy[1])
+    report = meshmark.detect((vertices, faces), bumpy, KEY, record=marked.record)
+    assert report.detected and report.ber <= 0.05
+    assert report.evidence["smoothing_explained"] > 0.5
+
+
+@pytest.mark.parametrize("spec", ["none", "noise:amplitude=0.005", "quantize:bits=8"])
+def test_an_unsmoothed_suspect_is_left_exactly_as_it_is(bumpy, marked, spec):
+    vertices = marked.vertices if spec == "none" else attacks.apply(spec, marked.vertices, bumpy[1])[0]
+    result = cancel_smoothing(vertices, bumpy[0], bumpy[1])
+    assert not result.applied and result.vertices is vertices or np.array_equal(result.vertices, vertices)
+
+
+def test_an_exact_copy_of_the_original_is_untouched(bumpy):
+    result = cancel_smoothing(bumpy[0].copy(), bumpy[0], bumpy[1])
+    assert not result.applied and np.array_equal(result.vertices, bumpy[0])
+
+
+def test_a_smoothed_unmarked_copy_is_not_detected(bumpy, marked):
+    vertices, faces = attacks.apply("smooth:iterations=50,lam=0.03", bumpy[0], bumpy[1])
+    report = meshmark.detect((vertices, faces), bumpy, KEY, record=marked.record)
+    assert not report.detected
+
+
+def test_a_smoothed_copy_with_the_wrong_key_is_not_detected(bumpy, marked):
+    vertices, faces = attacks.apply("smooth:iterations=50,lam=0.03", marked.vertices, bumpy[1])
+    report = meshmark.detect((vertices, faces), bumpy, "another key", record=marked.record)
+    assert not report.detected
