@@ -6,7 +6,11 @@ by all grid coordinates), so a long run can be stopped and continued. At the end
 grid are summarised as Markdown tables (``summary.md``), the paper's threshold calibration beside
 the exact analytic false-positive probability (``calibration.md``), the issue's targets marked
 met or missed (``targets.md``), PNG plots (``plots/``) and pictures of the first mesh
-(``renders/``).
+(``renders/``). A grid of two or more schemes also gets them side by side (``side_by_side.md``
+and ``plots/side_by_side_*.png``): the first scheme's settings beside every other scheme's at
+the same strength token, per mesh and attack, with the ratio of their BERs and the timings of
+the same run; ``--doc FILE`` writes that into a Markdown file too (the ``compare`` grid does it
+for docs/results.md).
 
 Besides the watermarked copies, each embedding gets control trials that must not be detected:
 the unwatermarked original (as it is and lightly noised) and the watermarked copy read with a
@@ -27,6 +31,8 @@ import hashlib
 import json
 import math
 import os
+import re
+import shlex
 import sys
 import time
 from collections import defaultdict
@@ -55,10 +61,14 @@ COLUMNS = KEY_COLUMNS + (
     "family", "x", "vertices", "slots_per_bit", "scale", "rms", "mrms", "hausdorff",
     "detected", "correlation", "ber", "p_false_positive", "tampered_fraction", "readable_fraction",
     "embed_seconds", "attack_seconds", "detect_seconds", "code", "error",
+    # Added later (older results files lack them and read as empty): how many embeddings the
+    # MRMS search made, the scheme's own time for the one kept, and the registration's share of
+    # detect_seconds.
+    "embed_calls", "embed_once_seconds", "register_seconds",
 )
 FLOAT_COLUMNS = ("x", "slots_per_bit", "scale", "rms", "mrms", "hausdorff", "correlation", "ber",
                  "p_false_positive", "tampered_fraction", "readable_fraction", "embed_seconds",
-                 "attack_seconds", "detect_seconds")
+                 "attack_seconds", "detect_seconds", "embed_calls", "embed_once_seconds", "register_seconds")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -173,6 +183,15 @@ class Grid:
 
 
 PAPER_MESHES = ("bunny", "horse", "venus_head", "dragon_10k")
+# Every shared mesh that loads: the 64-bit ones first, then those under 12,000 vertices (16 bits).
+COMPARE_MESHES = ("bunny", "horse", "venus_head", "dragon", "dragon_10k", "fandisk", "teapot", "bunny_lowres", "spot")
+# The protocol of Wang, Lavoue, Denis and Baskurt (2010).
+BENCHMARK_ATTACKS = (
+    none_case(), *(noise_case(a) for a in (0.0005, 0.001, 0.003, 0.005)), *map(smooth_case, (5, 10, 30, 50)),
+    *map(quantize_case, (11, 10, 9, 8, 7)), *map(subdivide_case, ("midpoint", "sqrt3", "loop")),
+    *map(simplify_case, (0.1, 0.3, 0.5, 0.7)), *map(crop_case, (0.1, 0.3, 0.5, 0.7)),
+    similarity_case(), reorder_case(),
+)
 # The paper's alpha, the issue's additive 1e-4 RMS, and both modes at the MRMS budget.
 PAPER_SETTINGS = (("paper", "alpha=0.03"), ("paper", "mrms=1e-4"), ("additive", "1e-4"), ("additive", "mrms=1e-4"))
 
@@ -190,13 +209,19 @@ GRIDS = {
     "benchmark": Grid(
         "benchmark",
         PAPER_MESHES,
-        (none_case(), *(noise_case(a) for a in (0.0005, 0.001, 0.003, 0.005)), *map(smooth_case, (5, 10, 30, 50)),
-         *map(quantize_case, (11, 10, 9, 8, 7)), *map(subdivide_case, ("midpoint", "sqrt3", "loop")),
-         *map(simplify_case, (0.1, 0.3, 0.5, 0.7)), *map(crop_case, (0.1, 0.3, 0.5, 0.7)),
-         similarity_case(), reorder_case()),
+        BENCHMARK_ATTACKS,
         PAPER_SETTINGS,
         schemes=("bnbw", "cho2007"),
         description="The protocol of the 3D mesh watermarking benchmark (Wang, Lavoue, Denis and Baskurt 2010).",
+    ),
+    "compare": Grid(
+        "compare",
+        COMPARE_MESHES,
+        BENCHMARK_ATTACKS,
+        (("additive", "mrms=1e-4"),),
+        schemes=("bnbw", "cho2007"),
+        description="bnbw (additive) beside cho2007 at the same measured distortion (MRMS 1e-4 of the bbox "
+                    "diagonal), every shared mesh, the benchmark's attacks, timings from the same run.",
     ),
     "ci": Grid(
         "ci",
@@ -241,7 +266,7 @@ def build_grid(name="ci", *, meshes=None, attacks_=None, modes=None, strengths=N
     Parameters
     ----------
     name : str
-        ``paper``, ``benchmark`` or ``ci``.
+        ``paper``, ``benchmark``, ``compare`` or ``ci``.
     meshes, modes, strengths, schemes_ : sequence of str, optional
         Replace the grid's. Giving ``modes`` or ``strengths`` crosses them with the grid's other
         list; combinations a mode cannot take (``alpha`` outside paper mode) are left out.
@@ -369,38 +394,76 @@ def scheme_params(scheme, mode, strength):
     return params
 
 
-def embed_setting(mesh, key, scheme, mode, strength, bits, *, tolerance=0.03, attempts=8):
+def embed_setting(mesh, key, scheme, mode, strength, bits, *, tolerance=0.03, attempts=8, stats=None):
     """Embed at a setting. For ``mrms=M`` search the RMS strength whose measured MRMS lies in
     ``[M (1 - tolerance), M]``, and keep the strongest embedding within the budget.
 
     MRMS grows about linearly with the displacement, so a proportional correction usually lands
     in the window at once; the paper's rule, whose spikes fold the surface, is not that regular,
-    so once the budget is bracketed the search bisects.
+    so once the budget is bracketed the search bisects. A strength the scheme refuses (cho2007
+    refuses one below the displacement its payload needs at least) counts as too weak: the
+    search doubles it, then bisects between the refused and the accepted strengths. When even
+    the weakest accepted embedding exceeds the budget after a refusal, the budget is out of the
+    scheme's reach and a ParameterError says so with the measured MRMS.
+
+    ``stats``, a dict, receives ``calls``: how many embeddings were made.
     """
+    stats = {} if stats is None else stats
+    stats["calls"] = 0
     params = scheme_params(scheme, mode, strength)
-    result = api.embed(mesh.data, key, bits=bits, scheme=scheme, **params)
     kind, _, value = strength.rpartition("=")
+
+    def attempt_embed():
+        stats["calls"] += 1
+        return api.embed(mesh.data, key, bits=bits, scheme=scheme, **params)
+
     if kind != "mrms":
-        return result
+        return attempt_embed()
     if "strength" not in params:
         raise ParameterError(f"scheme {scheme} takes no strength, so mrms=M cannot be searched")
     target = float(value)
     aim = target * (1 - tolerance / 2)  # the middle of the window
     below = above = None  # (strength, result) closest to the budget from either side
+    refused = None  # (largest refused strength, its error)
+    first_refusal = None
     for attempt in range(attempts + 1):
-        achieved = result.distortion["mrms"]
-        if achieved <= target and (below is None or achieved > below[1].distortion["mrms"]):
-            below = (params["strength"], result)
-        if achieved > target and (above is None or params["strength"] < above[0]):
-            above = (params["strength"], result)
-        if target * (1 - tolerance) <= achieved <= target or attempt == attempts:
+        try:
+            result = attempt_embed()
+        except ParameterError as error:
+            if refused is None or params["strength"] > refused[0]:
+                refused = (params["strength"], error)
+            first_refusal = first_refusal or error
+            result = None
+        if result is not None:
+            achieved = result.distortion["mrms"]
+            if achieved <= target and (below is None or achieved > below[1].distortion["mrms"]):
+                below = (params["strength"], result)
+            if achieved > target and (above is None or params["strength"] < above[0]):
+                above = (params["strength"], result)
+            if target * (1 - tolerance) <= achieved <= target:
+                break
+        if attempt == attempts:
             break
         if below and above:
             params["strength"] = math.sqrt(below[0] * above[0])
+        elif above and refused and refused[0] < above[0]:
+            params["strength"] = math.sqrt(refused[0] * above[0])
+        elif result is None:
+            if params["strength"] >= 1e-2:
+                break
+            params["strength"] = float(min(params["strength"] * 2, 1e-2))
         else:
             params["strength"] = float(np.clip(params["strength"] * aim / achieved, 1e-7, 1e-2))
-        result = api.embed(mesh.data, key, bits=bits, scheme=scheme, **params)
-    return below[1] if below else result
+    if below:
+        return below[1]
+    if above is None:
+        raise first_refusal
+    if refused is not None:
+        raise ParameterError(
+            f"{scheme} cannot carry {bits} bits within MRMS {target:g}: the weakest embedding it "
+            f"accepted (strength {above[0]:.3g}) has MRMS {above[1].distortion['mrms']:.3g}, and it "
+            f"refused strength {refused[0]:.3g} ({refused[1]})")
+    return result if result is not None else above[1]
 
 
 def _attack(case, vertices, faces, trial):
@@ -458,10 +521,11 @@ def read_rows(path):
         return []
     with path.open(newline="", encoding="utf-8") as handle:
         reader = csv.DictReader(handle)
-        if reader.fieldnames and tuple(reader.fieldnames) != COLUMNS:
-            raise ParameterError(f"{path} has other columns than this version writes; use another --out")
+        _check_columns(path, reader.fieldnames)
         rows = list(reader)
     for row in rows:
+        for column in COLUMNS:
+            row.setdefault(column, "")  # a column this version added
         for column in FLOAT_COLUMNS:
             row[column] = float(row[column]) if row[column] not in ("", None) else math.nan
         row["detected"] = {"True": True, "False": False}.get(row["detected"])
@@ -470,12 +534,45 @@ def read_rows(path):
     return rows
 
 
+def _check_columns(path, fieldnames):
+    """Accept this version's columns, or an older file's (every grid coordinate, and no column
+    this version does not know); raise ParameterError otherwise."""
+    if not fieldnames or tuple(fieldnames) == COLUMNS:
+        return
+    if set(KEY_COLUMNS) <= set(fieldnames) <= set(COLUMNS):
+        return
+    raise ParameterError(f"{path} has other columns than this version writes; use another --out")
+
+
+def _csv_header(path):
+    with Path(path).open(newline="", encoding="utf-8") as handle:
+        return next(csv.reader(handle), None)
+
+
 class ResultsFile:
-    """The CSV every finished row is appended to at once, so a crash loses one row at most."""
+    """The CSV every finished row is appended to at once, so a crash loses one row at most.
+
+    A file written by an older version (fewer columns) is rewritten once with this version's
+    header, its rows kept and the new columns left empty, before anything is appended."""
 
     def __init__(self, path):
         self.path = Path(path)
-        self.done = {row_key(row) for row in read_rows(self.path)}
+        rows = read_rows(self.path)
+        if rows and tuple(_csv_header(self.path)) != COLUMNS:
+            self._upgrade()
+        self.done = {row_key(row) for row in rows}
+
+    def _upgrade(self):
+        with self.path.open(newline="", encoding="utf-8") as handle:
+            rows = list(csv.DictReader(handle))
+        partial = self.path.with_name(self.path.name + ".upgrading")
+        with partial.open("w", newline="", encoding="utf-8") as handle:
+            writer = csv.DictWriter(handle, COLUMNS)
+            writer.writeheader()
+            writer.writerows({c: row.get(c, "") for c in COLUMNS} for row in rows)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(partial, self.path)
 
     def append(self, row):
         new = not self.path.exists() or self.path.stat().st_size == 0
@@ -535,17 +632,20 @@ def run_job(job, mesh, bar=None):
     base = {"mesh": job.mesh, "bits": job.bits, "scheme": job.scheme, "mode": job.mode,
             "strength": job.strength, "trial": job.trial, "vertices": len(mesh.vertices)}
     started = time.perf_counter()
+    stats = {}
     try:
-        marked = embed_setting(mesh, trial_key(job.trial), job.scheme, job.mode, job.strength, job.bits)
+        marked = embed_setting(mesh, trial_key(job.trial), job.scheme, job.mode, job.strength, job.bits, stats=stats)
     except MeshmarkError as error:  # e.g. a mesh too small for the payload: every row says why
         for kind, case in job.rows:
-            yield {**base, **_case_columns(kind, case), "error": f"embed: {error}"}
+            yield {**base, **_case_columns(kind, case), "error": f"embed: {error}",
+                   "embed_seconds": time.perf_counter() - started, "embed_calls": stats.get("calls")}
         return
     embed_seconds = time.perf_counter() - started
     base.update({
         "slots_per_bit": marked.info.get("slots_per_bit"), "scale": marked.record["params"].get("scale"),
         "rms": marked.distortion.get("rms"), "mrms": marked.distortion.get("mrms"),
         "hausdorff": marked.distortion.get("hausdorff"), "embed_seconds": embed_seconds,
+        "embed_calls": stats["calls"], "embed_once_seconds": marked.timing.get("embed"),
     })
     for kind, case in job.rows:
         if bar is not None:
@@ -578,7 +678,7 @@ def detect_row(kind, case, mesh, marked, trial):
         "detected": report.detected, "correlation": report.correlation, "ber": report.ber,
         "p_false_positive": report.p_false_positive, "tampered_fraction": report.tampered_fraction,
         "readable_fraction": report.readable_fraction, "attack_seconds": attacked - started,
-        "detect_seconds": report.timing["total"],
+        "detect_seconds": report.timing["total"], "register_seconds": report.timing.get("register"),
     }
 
 
@@ -671,7 +771,7 @@ def distortion_table(rows):
     body = []
     marked = [r for r in rows if r["kind"] == "marked"]
     for key, chunk in group(marked, "scheme", "mode", "strength", "mesh", "bits").items():
-        def mean(column, spec):
+        def mean(column, spec, chunk=chunk):
             return fmt(finite_mean(r[column] for r in chunk), spec)
 
         readable = fmt(finite_mean(r["readable_fraction"] for r in chunk if not r["spec"]), ".3f")
@@ -705,8 +805,8 @@ def error_lines(rows):
 def summary_markdown(grid, rows):
     """``summary.md``: distortion, mean BER, correlation and detection rate, controls, errors."""
     parts = [f"# Benchmark grid `{grid.name}`", grid.description,
-             f"{len(rows)} rows; {grid.trials} trial(s); detection at false-alarm rate {FALSE_ALARM:g}. "
-             "Means over trials of the watermarked copies; columns are mesh (payload bits).",
+             (f"{len(rows)} rows; {grid.trials} trial(s); detection at false-alarm rate {FALSE_ALARM:g}. "
+             "Means over trials of the watermarked copies; columns are mesh (payload bits)."),
              "## Distortion of the embedding (fractions of the bbox diagonal)", distortion_table(rows),
              "## Mean bit error rate", metric_tables(rows, "ber"),
              "## Mean correlation", metric_tables(rows, "correlation"),
@@ -788,8 +888,8 @@ def targets_markdown(rows):
     for the setting that meets most targets."""
     verdict = evaluate_targets(rows)
     controls = verdict["controls"]
-    text = [f"# Targets\n\nMean over trials, for settings whose mean MRMS is at most {MRMS_BUDGET:g} of the bbox "
-            "diagonal (\"over\": that setting exceeds the budget on that mesh)."]
+    text = [(f"# Targets\n\nMean over trials, for settings whose mean MRMS is at most {MRMS_BUDGET:g} of the bbox "
+            "diagonal (\"over\": that setting exceeds the budget on that mesh).")]
     if verdict["targets"]:
         best = verdict["best"]
         text.append(f"Verdicts for the setting that meets most targets: **{setting_name(best)}**.")
@@ -812,11 +912,11 @@ def calibration_markdown(rows=(), *, seeds=5):
     beside the exact binomial false-positive probability, and the null correlations measured on
     this grid's controls."""
     lines = ["# Threshold calibration", "",
-             "The paper draws 1000 random +-1 sequences of length 100, embeds 500 of them, and correlates "
+             ("The paper draws 1000 random +-1 sequences of length 100, embeds 500 of them, and correlates "
              "each embedded sequence with every other one; all correlations stayed below 0.45, so it set "
              "the threshold to 0.5 (`meshmark.statistics.calibrate_threshold`). The exact probability that "
              "an unmarked mesh or a wrong key reaches a threshold is a binomial tail: each decoded bit "
-             "matches by a fair coin (`meshmark.statistics.false_positive_probability`).", ""]
+             "matches by a fair coin (`meshmark.statistics.false_positive_probability`)."), ""]
     body = []
     for length in (16, 40, 64, 100):
         seen = [statistics.calibrate_threshold(length=length, seed=s) for s in range(seeds)]
@@ -832,12 +932,12 @@ def calibration_markdown(rows=(), *, seeds=5):
         ["bits", f"largest random correlation ({seeds} seeds)", "P(correlation >= 0.5), exact",
          "P(any of 500 x 999 pairs >= 0.5), if independent", f"bits to match at false alarm {FALSE_ALARM:g}",
          "equivalent correlation"], body))
-    lines += ["", "Correlation of balanced +-1 sequences is 1 - 2 BER, so correlation >= 0.5 means at least 75 % "
+    lines += ["", ("Correlation of balanced +-1 sequences is 1 - 2 BER, so correlation >= 0.5 means at least 75 % "
               "of the bits match. The fourth column treats the 500 x 999 comparisons of the calibration as "
               "independent: it is the chance that the paper's procedure sees a correlation of 0.5 at all. The "
               "0.5 threshold is only as strict as the payload is long, which is why detection decides on the "
               "exact p-value at a chosen false-alarm rate instead (last two columns: the matching bits that "
-              "rate asks for, and the correlation that equals)."]
+              "rate asks for, and the correlation that equals).")]
     controls = [r for r in rows if r["kind"] != "marked" and not r["error"] and not math.isnan(r["correlation"])]
     if controls:
         body = []
@@ -856,8 +956,12 @@ def write_report(grid, out, *, plots=True, renders=True, mesh_dir=None):
     out = Path(out)
     rows = grid_rows(grid, read_rows(out / "results.csv"))
     written = []
-    for name, text in (("summary.md", summary_markdown(grid, rows)), ("calibration.md", calibration_markdown(rows)),
-                       ("targets.md", targets_markdown(rows))):
+    reports = [("summary.md", summary_markdown(grid, rows)), ("calibration.md", calibration_markdown(rows)),
+               ("targets.md", targets_markdown(rows))]
+    pairs = scheme_pairs(rows)
+    if pairs:
+        reports.append(("side_by_side.md", side_by_side_markdown(grid, rows, pairs=pairs)))
+    for name, text in reports:
         (out / name).write_text(text, encoding="utf-8")
         written.append(out / name)
     if plots or renders:
@@ -869,6 +973,8 @@ def write_report(grid, out, *, plots=True, renders=True, mesh_dir=None):
             return written
     if plots:
         written += write_plots(rows, out / "plots")
+        if pairs:
+            written += write_side_by_side_plots(rows, out / "plots", pairs)
     if renders and grid.meshes:
         written += write_renders(grid, out / "renders", mesh_dir=mesh_dir)
     return written
@@ -976,6 +1082,400 @@ def _distortion_plot(plt, rows, folder):
     return path
 
 
+# ---------------------------------------------------------------------------------------------
+# Side by side: the grid's first scheme beside each other one at the same strength token
+
+
+def scheme_pairs(rows):
+    """The (reference, other) settings compared side by side: every setting of the first scheme
+    in ``rows`` against every setting of another scheme with the same strength token (the same
+    distortion target, e.g. ``mrms=0.0001``). Empty when the rows hold one scheme only."""
+    settings = ordered(setting_of(r) for r in rows)
+    reference = settings[0][0] if settings else None
+    return [(a, b) for a in settings if a[0] == reference for b in settings if b[0] != reference and b[2] == a[2]]
+
+
+def ber_ratio(other, reference, bits):
+    """``(other + 1/bits) / (reference + 1/bits)``: one bit error's worth added to both BERs, so
+    that a zero divides nothing. "both 0" when both are 0, a dash when either is unmeasured."""
+    if any(v is None or math.isnan(v) for v in (other, reference)):
+        return "–"
+    if other == 0 and reference == 0:
+        return "both 0"
+    return f"{(other + 1 / bits) / (reference + 1 / bits):.2f}"
+
+
+def _measured(rows):
+    """Means over trials of a grid point: ``ber``, ``correlation``, ``detected`` (k/n) and the
+    first ``error`` when every row failed (None otherwise)."""
+    ok = [r for r in rows if not r["error"]]
+    if not ok:
+        return {"ber": math.nan, "correlation": math.nan, "detected": "–",
+                "error": _short_error(rows[0]["error"]) if rows else "not run"}
+    detected = sum(bool(r["detected"]) for r in ok)
+    return {"ber": finite_mean(r["ber"] for r in ok), "correlation": finite_mean(r["correlation"] for r in ok),
+            "detected": ("yes" if detected else "no") if len(ok) == 1 else f"{detected}/{len(ok)}", "error": None}
+
+
+def _failure(rows):
+    """The error shared by every row of a (mesh, setting), or None when some row ran."""
+    return None if not rows or any(not r["error"] for r in rows) else _short_error(rows[0]["error"])
+
+
+def _short_error(text):
+    """An error message with mesh paths cut to their file names (tables are read elsewhere)."""
+    return re.sub(r"(?<![\w.])/(?:[^\s/():]+/)+([^\s/():]+\.(?:ply|obj|off|stl|glb))", r"\1", text)
+
+
+def _short(setting, settings):
+    """A setting's name in a side-by-side table: the scheme alone when it has one setting there."""
+    return setting[0] if sum(s[0] == setting[0] for s in settings) == 1 else setting_name(setting)
+
+
+def _compare(reference, other):
+    """-1 when ``other`` has the lower BER, 1 when ``reference`` has, 0 when equal, None when
+    either is unmeasured."""
+    if any(math.isnan(v) for v in (reference, other)):
+        return None
+    return (other > reference) - (other < reference)
+
+
+def side_by_side_data(rows, pair):
+    """Per mesh of a pair of settings: every attack's measurements and the headline figures."""
+    reference, other = pair
+    marked = [r for r in rows if r["kind"] == "marked" and setting_of(r) in pair]
+    meshes = []
+    for (mesh, bits), per_mesh in group(marked, "mesh", "bits").items():
+        by_setting = group(per_mesh, "scheme", "mode", "strength")
+        attacks_ = []
+        for (attack,), chunk in group(per_mesh, "attack").items():
+            cells = {s: _measured([r for r in chunk if setting_of(r) == s]) for s in pair}
+            attacks_.append({"attack": attack, "spec": chunk[0]["spec"], "family": chunk[0]["family"],
+                             "x": chunk[0]["x"], "cells": cells,
+                             "order": _compare(cells[reference]["ber"], cells[other]["ber"])})
+        attacked = [a for a in attacks_ if a["spec"] and a["order"] is not None]
+        ratios = [(a["cells"][other]["ber"] + 1 / bits) / (a["cells"][reference]["ber"] + 1 / bits) for a in attacked]
+        meshes.append({
+            "mesh": mesh, "bits": bits, "vertices": int(per_mesh[0]["vertices"]), "attacks": attacks_,
+            "failure": {s: _failure(by_setting.get(s, [])) for s in pair},
+            "mrms": {s: finite_mean(r["mrms"] for r in by_setting.get(s, []) if not r["error"]) for s in pair},
+            "mean_ber": {s: finite_mean(a["cells"][s]["ber"] for a in attacked) for s in pair},
+            "other_lower": sum(a["order"] == -1 for a in attacked),
+            "reference_lower": sum(a["order"] == 1 for a in attacked),
+            "equal": sum(a["order"] == 0 for a in attacked),
+            "ratio": math.exp(np.mean(np.log(ratios))) if ratios else math.nan,
+        })
+    return meshes
+
+
+def _headline_table(data, pair):
+    names = [_short(s, pair) for s in pair]
+    body = []
+    for m in data:
+        failed = [s for s in pair if m["failure"][s]]
+        cells = [fmt(m["mrms"][s], ".2e") if not m["failure"][s] else "failed" for s in pair]
+        if failed:
+            cells += [fmt(m["mean_ber"][s]) if not m["failure"][s] else "failed" for s in pair] + ["–"] * 4
+        else:
+            cells += [fmt(m["mean_ber"][s]) for s in pair] + [m["other_lower"], m["reference_lower"], m["equal"],
+                                                              fmt(m["ratio"], ".2f")]
+        body.append([m["mesh"], m["vertices"], m["bits"], *cells])
+    return markdown_table(
+        ["mesh", "vertices", "bits", *(f"MRMS {n}" for n in names), *(f"mean BER {n}" for n in names),
+         f"attacks {names[1]} lower", f"attacks {names[0]} lower", "equal",
+         f"BER ratio {names[1]}/{names[0]} (geometric mean)"], body)
+
+
+def _attack_table(mesh_data, pair):
+    names = [_short(s, pair) for s in pair]
+    bits = mesh_data["bits"]
+    body = []
+    for a in mesh_data["attacks"]:
+        cells = [a["cells"][s] for s in pair]
+        ber = [fmt(c["ber"]) if not c["error"] else "failed" for c in cells]
+        corr = [fmt(c["correlation"]) if not c["error"] else "failed" for c in cells]
+        body.append([a["attack"], *ber, ber_ratio(cells[1]["ber"], cells[0]["ber"], bits), *corr,
+                     " / ".join(c["detected"] for c in cells)])
+    return markdown_table(["attack", *(f"BER {n}" for n in names), f"ratio {names[1]}/{names[0]}",
+                           *(f"correlation {n}" for n in names), f"detected ({' / '.join(names)})"], body)
+
+
+def _single_table(data, setting):
+    """BER of ``setting`` per attack (rows) and mesh (columns), for meshes where only it ran."""
+    columns = [(m["mesh"], m["bits"]) for m in data]
+    lookup = {(m["mesh"], m["bits"], a["attack"]): a["cells"][setting] for m in data for a in m["attacks"]}
+    attacks_ = ordered(a["attack"] for m in data for a in m["attacks"])
+    body = [[attack] + [fmt(lookup[(*c, attack)]["ber"]) if (*c, attack) in lookup and not lookup[(*c, attack)]["error"]
+                        else "failed" for c in columns] for attack in attacks_]
+    return markdown_table(["attack"] + [column_name(*c) for c in columns], body)
+
+
+def timing_table(rows, settings=None):
+    """Per setting and mesh: the achieved MRMS, the embeddings the MRMS search made, and medians
+    of the embedding time (the whole search with its distortion measurements, and the scheme's
+    own time for the kept embedding), the detection time and its registration share."""
+    body = []
+    chosen = [r for r in rows if settings is None or setting_of(r) in settings]
+    for key, chunk in group(chosen, "scheme", "mode", "strength", "mesh", "bits").items():
+        failure = _failure(chunk)
+        jobs = [c[0] for c in group(chunk, "trial").values()]  # the embedding columns repeat per row
+
+        def median(values, spec=".2f"):
+            values = [v for v in values if not math.isnan(v)]
+            return fmt(float(np.median(values)), spec) if values else "–"
+
+        ok = [r for r in chunk if not r["error"]]
+        if failure:
+            body.append([setting_name(key[:3]), key[3], int(chunk[0]["vertices"]), key[4], "failed",
+                         median((r["embed_calls"] for r in jobs), ".0f"), "–", "–", "–", "–"])
+            continue
+        body.append([setting_name(key[:3]), key[3], int(chunk[0]["vertices"]), key[4],
+                     fmt(finite_mean(r["mrms"] for r in ok), ".2e"), median((r["embed_calls"] for r in jobs), ".0f"),
+                     median(r["embed_seconds"] for r in jobs), median((r["embed_once_seconds"] for r in jobs), ".3f"),
+                     median(r["detect_seconds"] for r in ok), median((r["register_seconds"] for r in ok), ".2f")])
+    return markdown_table(["setting", "mesh", "vertices", "bits", "MRMS", "embeddings searched",
+                           "embed s (search + measuring)", "one embedding s", "detect s", "of which registration s"],
+                          body)
+
+
+def _wins(data, pair, *, limit=12):
+    """Markdown bullets: where the other scheme's BER is lower, and where the reference's is."""
+    names = [_short(s, pair) for s in pair]
+    lines = []
+    for winner, order in ((1, -1), (0, 1)):
+        found = [(m, a) for m in data for a in m["attacks"] if a["spec"] and a["order"] == order]
+        cells = [f"{m['mesh']} {a['attack']} ({fmt(a['cells'][pair[winner]]['ber'])} against "
+                 f"{fmt(a['cells'][pair[1 - winner]]['ber'])})" for m, a in found]
+        shown = "; ".join(cells[:limit]) + (f"; and {len(cells) - limit} more" if len(cells) > limit else "")
+        lines.append(f"- **{names[winner]} has the lower BER** in {len(found)} (mesh, attack) pairs"
+                     + (f": {shown}." if found else "."))
+    return "\n".join(lines)
+
+
+def side_by_side_markdown(grid, rows, *, pairs=None, heading="#", image_prefix="plots/", images=None):
+    """The side-by-side report: per pair of settings, the headline per mesh, a table attack x
+    (BER of each, their ratio, correlation, detection) per mesh where both ran, the meshes where
+    only one ran, where each has the lower BER, the timings, and links to the plots.
+
+    ``images`` (file names of the side-by-side plots) are linked with ``image_prefix``; by
+    default the names :func:`write_side_by_side_plots` gives them."""
+    pairs = scheme_pairs(rows) if pairs is None else pairs
+    h2, h3 = heading + "#", heading + "##"
+    versions = ordered(r["code"] for r in rows)
+    parts = [f"{heading} Side by side: grid `{grid.name}`" if heading == "#" else "",
+             (f"{len(rows)} rows of one run (code version {', '.join(versions)}); {grid.trials} trial(s) per grid "
+             f"point, so each BER below is {'one draw' if grid.trials == 1 else f'a mean of {grid.trials} draws'}; "
+             f"detection at false-alarm rate {FALSE_ALARM:g}."),
+             ("The **ratio** is `(BER_other + 1/b) / (BER_ref + 1/b)`, with `b` the payload bits: one bit "
+             "error's worth is added to both BERs so that a zero divides nothing. Above 1 the second scheme "
+             "makes more errors, below 1 fewer; \"both 0\" when neither makes any. The headline's ratio is "
+             "the geometric mean of the per-attack ratios over the attacked copies. \"failed\": the scheme "
+             "could not run there, for the reason listed.")]
+    for pair in pairs:
+        names = [_short(s, pair) for s in pair]
+        data = side_by_side_data(rows, pair)
+        both = [m for m in data if not any(m["failure"].values())]
+        parts += [f"{h2} {setting_name(pair[0])} beside {setting_name(pair[1])}",
+                  f"{h3} Headline per mesh", _headline_table(data, pair)]
+        failures = [f"- {m['mesh']}, {setting_name(s)}: {m['failure'][s]}" for m in data for s in pair if m["failure"][s]]
+        if failures:
+            parts += ["Could not run:", "\n".join(failures)]
+        if both:
+            parts += [f"{h3} Where each has the lower BER", _wins(both, pair)]
+        for m in both:
+            parts += [f"{h3} {column_name(m['mesh'], m['bits'])}, {m['vertices']} vertices", _attack_table(m, pair)]
+            partial = ordered(f"- {a['attack']}, {setting_name(s)}: {a['cells'][s]['error']}"
+                              for a in m["attacks"] for s in pair if a["cells"][s]["error"])
+            if partial:
+                parts.append("\n".join(partial))
+        for index, setting in enumerate(pair):
+            alone = [m for m in data if not m["failure"][setting] and m["failure"][pair[1 - index]]]
+            if alone:
+                parts += [f"{h3} BER of {names[index]} where {names[1 - index]} could not run", _single_table(alone, setting)]
+    if pairs:
+        settings = ordered(s for pair in pairs for s in pair)
+        parts += [f"{h2} Distortion and timing, same run",
+                  ("Medians per mesh. The embedding time includes the MRMS search (each of its embeddings is "
+                  "measured, and the surface sampling of MRMS and Hausdorff costs more than most embeddings); "
+                  "\"one embedding\" is the scheme's own time for the embedding kept. Detection includes "
+                  "registration onto the original for a non-blind scheme; a blind one reads the suspect as "
+                  "it is. Both schemes ran in the same process on the same machine, one row after the other."),
+                  timing_table(rows, settings)]
+        names = images if images is not None else side_by_side_plot_names(rows)
+        if names:
+            parts += [f"{h2} Plots", ("BER against the attack's strength, both schemes on the same axes, a panel "
+                      "per mesh (a panel names the scheme that could not run there).")]
+            parts += [f"![{name}]({image_prefix}{name})" for name in names]
+    return "\n\n".join(p for p in parts if p) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# Plots of the side by side
+
+
+def _save_small_png(fig, path, dpi):
+    """Save a figure as a PNG of 64 colours (a quarter of the size; line plots need no more), or
+    as it is without Pillow."""
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=dpi, format="png")
+    try:
+        from PIL import Image
+    except ImportError:
+        Path(path).write_bytes(buffer.getvalue())
+        return
+    buffer.seek(0)
+    with Image.open(buffer) as image:
+        image.convert("RGB").quantize(colors=64, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+
+
+def _curve_families(rows):
+    """Attack families with at least two numbered attacks, in grid order."""
+    marked = [r for r in rows if r["kind"] == "marked"]
+    return [f for f in ordered(r["family"] for r in marked)
+            if len({r["x"] for r in marked if r["family"] == f and not math.isnan(r["x"])}) >= 2]
+
+
+def _categorical_attacks(rows):
+    return ordered(r["attack"] for r in rows if r["kind"] == "marked" and r["spec"] and math.isnan(r["x"]))
+
+
+def side_by_side_plot_names(rows):
+    names = [f"side_by_side_{_slug(family)}.png" for family in _curve_families(rows)]
+    return names + (["side_by_side_other_attacks.png"] if _categorical_attacks(rows) else [])
+
+
+def write_side_by_side_plots(rows, folder, pairs=None, *, columns=3, dpi=80):
+    """A figure per attack family: BER against the attack's strength, a panel per mesh, a line
+    per setting of the pairs; and one figure of grouped bars for the attacks without a strength
+    (subdivision, similarity, reordering). Returns the paths."""
+    pairs = scheme_pairs(rows) if pairs is None else pairs
+    settings = ordered(s for pair in pairs for s in pair)
+    if not settings:
+        return []
+    plt = _pyplot()
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    marked = [r for r in rows if r["kind"] == "marked" and setting_of(r) in settings]
+    meshes = ordered((r["mesh"], r["bits"]) for r in marked)
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colours = dict(zip(settings, palette * 9))
+    markers = dict(zip(settings, "osd^v<>" * 9))
+    labels = {s: setting_name(s) for s in settings}
+    failures = {(mesh, bits, s): _failure([r for r in marked if (r["mesh"], r["bits"]) == (mesh, bits)
+                                           and setting_of(r) == s]) for mesh, bits in meshes for s in settings}
+    nrows = math.ceil(len(meshes) / columns)
+    ncols = min(columns, len(meshes))
+
+    def figure(title):
+        legend_rows = math.ceil(len(settings) / min(len(settings), max(ncols, 2)))
+        fig, axes = plt.subplots(nrows, ncols, figsize=(3.2 * ncols, 2.5 * nrows + 0.5 + 0.2 * legend_rows),
+                                 squeeze=False)
+        for ax in axes.ravel()[len(meshes):]:
+            ax.set_visible(False)
+        fig.suptitle(title, fontsize=10)
+        return fig, axes.ravel()
+
+    def finish(fig, axes, name):
+        for ax, (mesh, bits) in zip(axes, meshes):
+            ax.set_title(column_name(mesh, bits), fontsize=8)
+            ax.set_ylim(-0.02, 0.7)
+            ax.tick_params(labelsize=7)
+            missing = [labels[s] for s in settings if failures[(mesh, bits, s)]]
+            if missing:
+                ax.text(0.03, 0.95, "could not run:\n" + "\n".join(missing), transform=ax.transAxes, ha="left",
+                        va="top", fontsize=6, color="dimgrey")
+        handles = [plt.Line2D([], [], color=colours[s], marker=markers[s], label=labels[s]) for s in settings]
+        legend_columns = min(len(settings), max(ncols, 2))
+        fig.legend(handles=handles, loc="lower center", ncol=legend_columns, fontsize=7)
+        legend_rows = math.ceil(len(settings) / legend_columns)
+        fig.tight_layout(rect=(0, (0.15 + 0.2 * legend_rows) / fig.get_figheight(), 1, 1))
+        path = folder / name
+        _save_small_png(fig, path, dpi)
+        plt.close(fig)
+        return path
+
+    written = []
+    for family in _curve_families(marked):
+        fig, axes = figure(f"BER after {family}")
+        for ax, (mesh, bits) in zip(axes, meshes):
+            for s in settings:
+                chunk = [r for r in marked if r["family"] == family and (r["mesh"], r["bits"]) == (mesh, bits)
+                         and setting_of(r) == s and not r["error"] and not math.isnan(r["x"])]
+                points = sorted((x[0], finite_mean(r["ber"] for r in c)) for x, c in group(chunk, "x").items())
+                if points:
+                    x, y = zip(*points)
+                    ax.plot(x, y, marker=markers[s], color=colours[s], markersize=4, linewidth=1.2)
+            ax.set_xlabel(family, fontsize=7)
+        for ax in axes[::ncols]:
+            ax.set_ylabel("bit error rate", fontsize=7)
+        written.append(finish(fig, axes, f"side_by_side_{_slug(family)}.png"))
+    others = _categorical_attacks(marked)
+    if others:
+        fig, axes = figure("BER after the attacks without a strength")
+        width = 0.8 / len(settings)
+        for ax, (mesh, bits) in zip(axes, meshes):
+            for i, s in enumerate(settings):
+                values = [finite_mean(r["ber"] for r in marked if r["attack"] == a and setting_of(r) == s
+                                      and (r["mesh"], r["bits"]) == (mesh, bits) and not r["error"]) for a in others]
+                at = np.arange(len(others)) + (i - (len(settings) - 1) / 2) * width
+                ax.bar(at, np.nan_to_num(values), width, color=colours[s])
+                ax.plot(at, values, linestyle="", marker=markers[s], color=colours[s], markersize=3)  # shows a 0
+            ax.set_xticks(np.arange(len(others)))
+            ax.set_xticklabels(others, rotation=30, ha="right", fontsize=6)
+        for ax in axes[::ncols]:
+            ax.set_ylabel("bit error rate", fontsize=7)
+        written.append(finish(fig, axes, "side_by_side_other_attacks.png"))
+    return written
+
+
+# ---------------------------------------------------------------------------------------------
+# The side by side in the documentation
+
+DOC_BEGIN = "<!-- BEGIN generated by meshmark bench --doc: edit bench.side_by_side_doc, not this block -->"
+DOC_END = "<!-- END generated by meshmark bench --doc -->"
+
+
+def side_by_side_doc(grid, rows, out, doc, command):
+    """Write the side-by-side section into the Markdown file ``doc``: the block between
+    :data:`DOC_BEGIN` and :data:`DOC_END` is replaced (appended under a heading of its own when
+    the file has none), and the plots of ``out/plots`` are copied to ``img/GRID/`` beside the
+    file. Text outside the block (an explanation written by hand) is kept. Returns the paths
+    written."""
+    import shutil
+
+    doc, out = Path(doc), Path(out)
+    pairs = scheme_pairs(rows)
+    if not pairs:
+        raise ParameterError(f"grid {grid.name} has one scheme: nothing to put side by side in {doc}")
+    images = doc.parent / "img" / grid.name
+    names = [n for n in side_by_side_plot_names(rows) if (out / "plots" / n).is_file()]
+    if names:
+        images.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name in names:
+        shutil.copyfile(out / "plots" / name, images / name)
+        written.append(images / name)
+    dates = sorted({time.strftime("%Y-%m-%d", time.localtime((out / "results.csv").stat().st_mtime))})
+    intro = (f"Generated from one run of\n\n    {command}\n\n"
+             f"(finished {dates[0]}; rerunning the command resumes it and rewrites this block; after a change "
+             f"of the code, delete `{out}/results.csv` first, or the rows of the old code stay). The grid: "
+             f"{grid.description} The same tables are in `{out}/side_by_side.md`, the plots in `{out}/plots/`.")
+    body = side_by_side_markdown(grid, rows, pairs=pairs, heading="##", image_prefix=f"img/{grid.name}/", images=names)
+    block = f"{DOC_BEGIN}\n\n{intro}\n\n{body.strip()}\n\n{DOC_END}"
+    text = doc.read_text(encoding="utf-8") if doc.is_file() else ""
+    if DOC_BEGIN in text and DOC_END in text:
+        before, _, rest = text.partition(DOC_BEGIN)
+        _, _, after = rest.partition(DOC_END)
+        text = before + block + after
+    else:
+        title = f"## {' beside '.join(ordered(s[0] for pair in pairs for s in pair))}, same run"
+        text = text.rstrip("\n") + ("\n\n" if text else "") + f"{title}\n\n{block}\n"
+    doc.write_text(text, encoding="utf-8")
+    return [doc, *written]
+
+
 def tamper_attack(view):
     """The attack of the tamper-map picture: the top fifth of the model cut away (the crop keeps
     the side the plane's normal points to), which a side view shows."""
@@ -1023,14 +1523,16 @@ def write_renders(grid, folder, *, mesh_dir=None):
 @click.option("--strengths", help="Comma-separated strengths: RMS numbers, alpha=A (paper mode), mrms=M.")
 @click.option("--bits", help="Comma-separated payload lengths [default: 16 below 12,000 vertices, else 64].")
 @click.option("--trials", type=int, help="Trials (seeds) per grid point.")
-@click.option("--schemes", "scheme_names", help="Comma-separated scheme names.")
+@click.option("--scheme", "--schemes", "scheme_names", help="Comma-separated scheme names, run through the same grid.")
 @click.option("--mesh-dir", type=click.Path(file_okay=False), help="Folder of the named meshes [default ../shared/meshes].")
 @click.option("--out", default="bench-out", show_default=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary instead of text.")
 @click.option("--plots/--no-plots", default=True, show_default=True, help="Write PNG plots.")
 @click.option("--renders/--no-renders", default=True, show_default=True, help="Write pictures of the first mesh.")
+@click.option("--doc", type=click.Path(dir_okay=False), help="Also write the side-by-side section into this Markdown "
+              "file (between its generated-block markers; appended if absent), with its plots in img/GRID/ beside it.")
 def bench_command(grid_name, meshes, attack_specs, modes, strengths, bits, trials, scheme_names, mesh_dir, out,
-                  as_json, plots, renders):
+                  as_json, plots, renders, doc):
     """Run a benchmark grid (resumable: rows already in OUT/results.csv are skipped) and write
     Markdown tables, plots and renders to OUT."""
     try:
@@ -1039,6 +1541,15 @@ def bench_command(grid_name, meshes, attack_specs, modes, strengths, bits, trial
         started = time.perf_counter()
         added = run_grid(grid, out, mesh_dir=mesh_dir, progress=not as_json)
         written = write_report(grid, out, plots=plots, renders=renders, mesh_dir=mesh_dir)
+        if doc:
+            options = {"--meshes": meshes, "--attacks": attack_specs, "--modes": modes, "--strengths": strengths,
+                       "--bits": bits, "--trials": trials, "--scheme": scheme_names, "--mesh-dir": mesh_dir}
+            command = " ".join(["meshmark bench --grid", grid_name, *(f"{k} {shlex.quote(str(v))}" for k, v in
+                                                                      options.items() if v is not None),
+                                "--out", shlex.quote(str(out)), *([] if plots else ["--no-plots"]),
+                                *([] if renders else ["--no-renders"]), "--doc", shlex.quote(str(doc))])
+            rows = grid_rows(grid, read_rows(Path(out) / "results.csv"))
+            written += side_by_side_doc(grid, rows, out, doc, command)
     except MeshmarkError as error:
         raise click.ClickException(str(error)) from None
     rows = grid_rows(grid, read_rows(Path(out) / "results.csv"))
