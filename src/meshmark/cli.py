@@ -130,9 +130,20 @@ def keygen(output, force):
     click.echo(f"wrote key {output} (fingerprint {key.fingerprint()})")
 
 
+def catalogue_options(command):
+    """--jobs and --scheduler: how a catalogue (several inputs, a folder or a glob) runs."""
+    command = click.option("--scheduler", metavar="ADDRESS",
+                           help="Catalogues: run on the Dask cluster of this scheduler, e.g. tcp://host:8786 "
+                                "(pip install 'meshmark[cluster]'; files at the same paths on every worker).")(command)
+    command = click.option("--jobs", type=click.IntRange(min=1),
+                           help="Catalogues: worker processes on this machine [default: all cores].")(command)
+    return command
+
+
 @main.command()
-@click.argument("input_path", metavar="IN", type=click.Path(dir_okay=False))
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Watermarked mesh to write.")
+@click.argument("inputs", metavar="IN...", nargs=-1, required=True, type=click.Path())
+@click.option("-o", "--output", "--out-dir", "output", type=click.Path(),
+              help="Watermarked mesh to write; for a catalogue, the folder to write into.")
 @key_options
 @click.option("--message", help="UTF-8 message to carry (up to 16 bytes); default: 64 key-derived bits.")
 @click.option("--bits", type=int, default=64, show_default=True, help="Length of the key-derived payload.")
@@ -150,18 +161,36 @@ def keygen(output, force):
 @click.option("--record", "record_path", type=click.Path(dir_okay=False), help="Record path [default OUT.meshmark.json].")
 @click.option("--force", is_flag=True, help="Overwrite an existing output.")
 @click.option("--allow-float32", is_flag=True, help="Allow STL/GLB output (float32 coordinates).")
+@catalogue_options
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @friendly_errors
-def embed(input_path, output, key, key_file, message, bits, strength, mode, alpha, sections, level, order,
-          layout, extra, scheme, record_path, force, allow_float32, as_json):
-    """Watermark IN and write OUT plus its record OUT.meshmark.json."""
-    from . import api, meshio
+def embed(inputs, output, key, key_file, message, bits, strength, mode, alpha, sections, level, order,
+          layout, extra, scheme, record_path, force, allow_float32, jobs, scheduler, as_json):
+    """Watermark IN and write OUT plus its record OUT.meshmark.json.
+
+    A catalogue (several files, folders, quoted glob patterns such as 'parts/**/*.obj') needs
+    -o/--out-dir FOLDER: every mesh is written there under its own name with its record, on all
+    cores or a Dask cluster; a bad file is reported at the end (exit 2) and the others go on.
+    """
+    from . import batch
 
     secret = _key(key, key_file)
     given = {"strength": strength, "mode": mode, "alpha": alpha, "sections": sections, "level": level,
              "order": order, "layout": layout}
     params = {name: value for name, value in given.items() if value is not None}
     params.update(_name_values(extra))
+    if batch.is_catalogue(inputs, folders=[output]):
+        settings = {"message": message, "bits": bits, "scheme": scheme, **params}
+        _embed_catalogue(inputs, output, secret, settings, record_path, force, allow_float32, jobs, scheduler, as_json)
+        return
+    if output is None:
+        raise click.UsageError("Missing option '-o' / '--output'.")
+    _embed_one(inputs[0], output, secret, message, bits, scheme, params, record_path, force, allow_float32, as_json)
+
+
+def _embed_one(input_path, output, secret, message, bits, scheme, params, record_path, force, allow_float32, as_json):
+    from . import api, meshio
+
     bar, advance = _stages(3, not as_json and sys.stderr.isatty())
     with bar:
         advance("load")
@@ -186,23 +215,121 @@ def embed(input_path, output, key, key_file, message, bits, strength, mode, alph
     click.echo(_table(rows, ["embedded", ""]))
 
 
+def _embed_catalogue(inputs, out_dir, secret, settings, record_path, force, allow_float32, jobs, scheduler, as_json):
+    from . import batch
+
+    if out_dir is None:
+        raise click.UsageError("several inputs, a folder or a glob need -o/--out-dir FOLDER, where the watermarked copies go")
+    if record_path is not None:
+        raise click.UsageError("--record names one file; in a catalogue each record is written beside its mesh")
+    inputs = batch.expand_inputs(inputs)
+    # Connect before planning, so that an unreachable cluster leaves no empty output folder.
+    with _catalogue_executor(jobs, scheduler, len(inputs)) as executor:
+        planned = batch.plan_embedding(inputs, out_dir, force=force, allow_float32=allow_float32, **settings)
+        report = _run_catalogue(batch.embed_file, planned, secret, executor, "embed", as_json)
+    if as_json:
+        _print_json(report.to_dict())
+    else:
+        rows = [(r["input"], r["output"], f"{r['distortion']['rms']:.2e}",
+                 f"{r['distortion'].get('hausdorff', float('nan')):.2e}", f"{r['timing']['total']:.2f}")
+                for r in report.results]
+        if rows:
+            click.echo(_table(rows, ["input", "output", "RMS", "Hausdorff", "seconds"]))
+        for result in report.results:
+            for warning in result.get("warnings", []):
+                click.echo(f"note: {warning}")
+        click.echo(f"watermarked {len(report.results)} of {report.total} files{_catalogue_tail(report)}")
+        _echo_failures(report)
+    sys.exit(EXIT_ERROR if report.failures else 0)
+
+
+def _catalogue_executor(jobs, scheduler, inputs):
+    """The backend for a catalogue of ``inputs`` files: Dask, a process pool, or this process."""
+    from . import batch
+
+    if scheduler is not None and jobs is not None:
+        raise click.UsageError("give --jobs or --scheduler, not both (the cluster's workers set the parallelism)")
+    if scheduler is not None:
+        return batch.make_executor("dask", address=scheduler)
+    if min(jobs or batch.available_cores(), inputs) <= 1:
+        return batch.make_executor("serial")  # one worker: spare the process start-up
+    return batch.make_executor("processes", workers=jobs)
+
+
+def _run_catalogue(function, planned, secret, executor, verb, as_json):
+    """Run a planned catalogue with one progress bar on stderr; returns the batch report."""
+    from tqdm import tqdm
+
+    from . import batch
+
+    failed = 0
+    bar = tqdm(total=len(planned), desc=verb, unit="file", file=sys.stderr, leave=False,
+               disable=as_json or not sys.stderr.isatty())
+
+    def advance(outcome):
+        nonlocal failed
+        if isinstance(outcome, batch.Failure):
+            failed += 1
+            bar.set_postfix_str(f"{failed} failed")
+        bar.update(1)
+
+    with bar:
+        return batch.run(function, planned, secret, executor, progress=advance)
+
+
+def _catalogue_tail(report):
+    workers = f", {report.workers} workers" if report.backend != "serial" else ""
+    failed = f"; {len(report.failures)} failed (listed on stderr)" if report.failures else ""
+    return f" in {report.seconds:.1f} s ({report.backend}{workers}){failed}"
+
+
+def _echo_failures(report):
+    for failure in report.failures:
+        click.echo(f"meshmark: error: {failure.error}", err=True)
+        if failure.traceback:
+            click.echo(failure.traceback, err=True)
+
+
 @main.command()
-@click.argument("suspect", type=click.Path(dir_okay=False))
-@click.option("--original", type=click.Path(dir_okay=False), help="The owner's original mesh (not needed by blind schemes).")
+@click.argument("suspects", metavar="SUSPECT...", nargs=-1, required=True, type=click.Path())
+@click.option("--original", type=click.Path(),
+              help="The owner's original mesh (not needed by blind schemes); for a catalogue, a mesh for all "
+                   "suspects or a folder of originals matched by file name, else by stem.")
 @key_options
-@click.option("--record", "record_path", type=click.Path(dir_okay=False), help="Record [default SUSPECT.meshmark.json if present].")
+@click.option("--record", "record_path", type=click.Path(),
+              help="Record [default SUSPECT.meshmark.json if present]; for a catalogue, a file or a folder of "
+                   "NAME.meshmark.json (suspect's or original's name).")
 @click.option("--message", help="The message expected, if known.")
 @click.option("--false-alarm", type=float, default=1e-6, show_default=True, help="Accepted false-positive probability.")
 @click.option("--scheme", help="Scheme to look for when there is no record [default bnbw].")
-@click.option("--tamper-map", type=click.Path(dir_okay=False), help="Write a vertex-coloured PLY of tampered regions.")
+@click.option("--tamper-map", type=click.Path(),
+              help="Write a vertex-coloured PLY of tampered regions; for a catalogue, a folder for NAME.tamper.ply.")
 @click.option("--force", is_flag=True, help="Overwrite an existing tamper map.")
+@catalogue_options
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @friendly_errors
-def detect(suspect, original, key, key_file, record_path, message, false_alarm, scheme, tamper_map, force, as_json):
-    """Tell whether SUSPECT carries the watermark KEY put in ORIGINAL (exit 0 yes, 1 no, 2 error)."""
-    from . import api
+def detect(suspects, original, key, key_file, record_path, message, false_alarm, scheme, tamper_map, force,
+           jobs, scheduler, as_json):
+    """Tell whether SUSPECT carries the watermark KEY put in ORIGINAL (exit 0 yes, 1 no, 2 error).
+
+    A catalogue (several suspects, folders, quoted glob patterns) is checked on all cores or a
+    Dask cluster; exit 2 if any file failed (after all others ran), else 1 if any suspect was not
+    detected, else 0.
+    """
+    from . import batch
 
     secret = _key(key, key_file)
+    if batch.is_catalogue(suspects, folders=[original, record_path, tamper_map]):
+        settings = {"message": message, "false_alarm": false_alarm, "scheme": scheme}
+        _detect_catalogue(suspects, original, secret, record_path, tamper_map, force, settings, jobs, scheduler,
+                          as_json)
+        return
+    _detect_one(suspects[0], original, secret, record_path, message, false_alarm, scheme, tamper_map, force, as_json)
+
+
+def _detect_one(suspect, original, secret, record_path, message, false_alarm, scheme, tamper_map, force, as_json):
+    from . import api
+
     bar, advance = _stages(4, not as_json and sys.stderr.isatty())
     with bar:
         report = api.detect(suspect, original, secret, record=record_path, message=message,
@@ -214,11 +341,10 @@ def detect(suspect, original, key, key_file, record_path, message, false_alarm, 
         _print_json(report.to_dict())
     else:
         r = report.registration
-        fmt = lambda x, f: "n/a" if x is None else format(x, f)  # noqa: E731
         rows = [
             ("verdict", "WATERMARK DETECTED" if report.detected else "not detected"),
-            ("correlation", fmt(report.correlation, ".3f")),
-            ("bit error rate", fmt(report.ber, ".3f")),
+            ("correlation", _maybe(report.correlation, ".3f")),
+            ("bit error rate", _maybe(report.ber, ".3f")),
             ("p(false positive)", f"{report.p_false_positive:.2e} (threshold {false_alarm:g})"),
             ("message", "n/a" if report.message_ok is None else (repr(report.message) if report.message_ok else "CRC fails")),
             ("tampered", f"{100 * report.tampered_fraction:.1f} % of readable vertices"),
@@ -231,6 +357,41 @@ def detect(suspect, original, key, key_file, record_path, message, false_alarm, 
         if tamper_map:
             click.echo(f"tamper map written to {tamper_map}")
     sys.exit(0 if report.detected else EXIT_NOT_DETECTED)
+
+
+def _maybe(value, spec):
+    return "n/a" if value is None else format(value, spec)
+
+
+def _detect_catalogue(suspects, original, secret, record_path, tamper_dir, force, settings, jobs, scheduler, as_json):
+    from . import batch
+
+    suspects = batch.expand_inputs(suspects)
+    with _catalogue_executor(jobs, scheduler, len(suspects)) as executor:
+        planned = batch.plan_detection(suspects, original, record=record_path, tamper_dir=tamper_dir, force=force,
+                                       **settings)
+        report = _run_catalogue(batch.detect_file, planned, secret, executor, "detect", as_json)
+    detected = sum(bool(r["detected"]) for r in report.results)
+    if as_json:
+        out = report.to_dict()
+        out["summary"].update(detected=detected, not_detected=len(report.results) - detected)
+        _print_json(out)
+    else:
+        rows = [(r["input"], r["original"] or "-", "yes" if r["detected"] else "NO", _maybe(r["ber"], ".3f"),
+                 f"{r['p_false_positive']:.1e}", repr(r["message"]) if r["message_ok"] else "-",
+                 f"{100 * r['tampered_fraction']:.0f} %", f"{r['timing']['total']:.2f}")
+                for r in report.results]
+        if rows:
+            click.echo(_table(rows, ["suspect", "original", "detected", "BER", "p(false pos.)", "message",
+                                     "tampered", "seconds"]))
+        for result in report.results:
+            for warning in result["warnings"]:
+                click.echo(f"note: {result['input']}: {warning}")
+        click.echo(f"detected in {detected} of {report.total} suspects{_catalogue_tail(report)}")
+        _echo_failures(report)
+    if report.failures:
+        sys.exit(EXIT_ERROR)
+    sys.exit(0 if detected == len(report.results) else EXIT_NOT_DETECTED)
 
 
 @main.command()

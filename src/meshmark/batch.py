@@ -1,0 +1,664 @@
+"""Catalogues: watermark or check many mesh files at once, on all cores or on a Dask cluster.
+
+A batch is a list of jobs. Each job is a pure function of its files, its settings and the key
+(embed: one mesh -> its watermarked copy and record; detect: one suspect and its original -> a
+result dict), so the results are bit-identical whichever backend ran them:
+
+- ``serial``: one job after the other in this process;
+- ``processes``: a local pool of worker processes (one per core by default);
+- ``dask``: a ``dask.distributed`` cluster, given the scheduler's address (``pip install
+  'meshmark[cluster]'``; the files must be at the same paths on every worker).
+
+A bad file does not stop the batch: its job returns a :class:`Failure` (the file and a one-line
+error) and the report lists it at the end.
+
+Code that runs a ``processes`` batch from a script needs the usual ``if __name__ ==
+"__main__":`` guard: workers do not fork the caller, they import its main module afresh.
+
+Examples
+--------
+>>> import pathlib, tempfile
+>>> from meshmark import batch, meshio
+>>> from meshmark.demo import demo_mesh
+>>> scratch = tempfile.TemporaryDirectory()
+>>> folder = pathlib.Path(scratch.name)
+>>> for seed in (1, 2):
+...     _ = meshio.write_mesh(folder / f"part{seed}.ply", *demo_mesh(subdivisions=4, seed=seed))
+>>> inputs = batch.expand_inputs([folder / "*.ply"])
+>>> jobs = batch.plan_embedding(inputs, folder / "marked")
+>>> with batch.make_executor("serial") as executor:
+...     report = batch.run(batch.embed_file, jobs, "a long passphrase", executor)
+>>> [pathlib.Path(result["output"]).name for result in report.results], report.failures
+(['part1.ply', 'part2.ply'], [])
+>>> scratch.cleanup()
+"""
+from __future__ import annotations
+
+import abc
+import glob
+import multiprocessing
+import os
+import time
+import traceback
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import api, meshio
+from .errors import MeshFileError, MeshmarkError
+from .keys import as_key
+from .record import record_path_for
+
+__all__ = [
+    "MESH_SUFFIXES",
+    "BatchReport",
+    "CatalogueError",
+    "DetectJob",
+    "EmbedJob",
+    "Executor",
+    "Failure",
+    "available_cores",
+    "backend_names",
+    "detect_file",
+    "embed_file",
+    "expand_inputs",
+    "is_catalogue",
+    "make_executor",
+    "plan_detection",
+    "plan_embedding",
+    "register_backend",
+    "run",
+]
+
+#: File name endings searched for in folders and glob matches (the formats meshio reads).
+MESH_SUFFIXES = tuple("." + name for name in meshio.FORMATS)
+TAMPER_MAP_SUFFIX = ".tamper.ply"
+CLUSTER_INSTALL_HINT = "pip install 'meshmark[cluster]'"
+# Thread pools that read their size from the environment when the library loads.
+# How pool workers start: see ProcessExecutor.
+DEFAULT_START_METHOD = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+THREAD_LIMIT_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                          "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+class CatalogueError(MeshmarkError):
+    """A batch cannot start: no input files, clashing output names, an output that would replace
+    an input, an unreachable cluster."""
+
+
+@dataclass(frozen=True)
+class Failure:
+    """A job that did not succeed: its input file and a one-line error (plus a traceback when
+    ``MESHMARK_DEBUG`` is set)."""
+
+    input: str
+    error: str
+    traceback: str | None = field(default=None, compare=False)
+
+    def to_dict(self):
+        out = {"input": self.input, "error": self.error}
+        if self.traceback:
+            out["traceback"] = self.traceback
+        return out
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the platform tells, else all)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _is_mesh_file(path: Path) -> bool:
+    # Hidden files are skipped: half-written temporaries of atomic writes start with a dot.
+    return path.suffix.lower() in MESH_SUFFIXES and not path.name.startswith(".") and path.is_file()
+
+
+def _is_pattern(item) -> bool:
+    return glob.has_magic(str(item)) and not Path(item).exists()
+
+
+def is_catalogue(items, *, folders=()) -> bool:
+    """Whether a command line names a batch rather than one file.
+
+    A batch is several inputs, a folder, or a glob pattern (that is not itself a file name), or
+    a single input with one of ``folders`` (e.g. the output) an existing folder or ending in a
+    path separator.
+
+    >>> is_catalogue(["part.obj"]), is_catalogue(["a.obj", "b.obj"]), is_catalogue(["*.obj"])
+    (False, True, True)
+    >>> is_catalogue(["part.obj"], folders=["marked/"])
+    True
+    """
+    items = list(items)
+    if len(items) != 1:
+        return True
+    if Path(items[0]).is_dir() or _is_pattern(items[0]):
+        return True
+    return any(f is not None and (Path(f).is_dir() or str(f).endswith(("/", os.sep))) for f in folders)
+
+
+def expand_inputs(items) -> list[Path]:
+    """The mesh files named by files, folders and glob patterns, in a stable order.
+
+    A folder gives the mesh files directly inside it (by extension: ``MESH_SUFFIXES``; use a
+    pattern such as ``"parts/**/*.obj"`` for sub-folders); a pattern gives the mesh files it
+    matches (``**`` spans folders). A file named explicitly is kept whatever its extension or
+    existence, so that its job reports what is wrong with it. Duplicates are dropped.
+
+    Raises
+    ------
+    CatalogueError
+        No inputs, or a folder or pattern that yields no mesh file (a typo, most likely).
+    """
+    found, seen = [], set()
+    for item in items:
+        path = Path(item)
+        if path.is_dir():
+            matches = sorted(p for p in path.iterdir() if _is_mesh_file(p))
+            if not matches:
+                raise CatalogueError(f"{item}: the folder holds no mesh files ({', '.join(MESH_SUFFIXES)})")
+        elif _is_pattern(item):
+            matches = sorted(Path(p) for p in glob.glob(str(item), recursive=True) if _is_mesh_file(Path(p)))
+            if not matches:
+                raise CatalogueError(f"{item}: the pattern matches no mesh files ({', '.join(MESH_SUFFIXES)})")
+        else:
+            matches = [path]
+        for match in matches:
+            identity = _identity(match)
+            if identity not in seen:
+                seen.add(identity)
+                found.append(match)
+    if not found:
+        raise CatalogueError("no input files given")
+    return found
+
+
+def _identity(path: Path):
+    """What makes two paths the same file: device and inode when it exists (hard links too)."""
+    try:
+        status = path.stat()
+        return (status.st_dev, status.st_ino)
+    except OSError:
+        return str(path.resolve())
+
+
+def _prepare_folder(folder: Path, role: str) -> None:
+    if folder.exists() and not folder.is_dir():
+        raise CatalogueError(f"{folder}: the {role} is a file, not a folder")
+    if not folder.parent.is_dir():
+        raise CatalogueError(f"{folder}: the {role}'s parent folder does not exist")
+    folder.mkdir(exist_ok=True)
+
+
+def _outputs_in(folder: Path, inputs, suffix="") -> list[Path]:
+    """``folder / (input name + suffix)`` for every input; refuses two inputs of the same name."""
+    outputs, taken = [], {}
+    for source in inputs:
+        output = folder / (source.name + suffix)
+        # Case-folded: on macOS and Windows "Part.obj" and "part.obj" are one file.
+        other = taken.setdefault(output.name.casefold(), source)
+        if other is not source:
+            raise CatalogueError(f"{other} and {source} would both be written to {output}; "
+                                 "rename one or run them into different folders")
+        outputs.append(output)
+    return outputs
+
+
+def _refuse_replacing(inputs, written) -> None:
+    protected = {_identity(p) for p in inputs}
+    for path in written:
+        if _identity(path) in protected:
+            raise CatalogueError(f"{path}: would replace an input file; choose another output folder")
+
+
+# --------------------------------------------------------------------------- jobs
+
+
+@dataclass(frozen=True)
+class EmbedJob:
+    """Watermark ``source`` into ``output`` (and its record ``output.meshmark.json``).
+
+    ``settings`` are :func:`meshmark.embed` keyword arguments (message, bits, scheme and the
+    scheme's parameters).
+    """
+
+    source: Path
+    output: Path
+    settings: dict = field(default_factory=dict)
+    force: bool = False
+    allow_float32: bool = False
+
+
+@dataclass(frozen=True)
+class DetectJob:
+    """Check ``suspect`` against ``original`` (None for blind schemes).
+
+    ``record`` None means the record beside the suspect, as for one file. ``settings`` are
+    :func:`meshmark.detect` keyword arguments (message, false_alarm, scheme).
+    """
+
+    suspect: Path
+    original: Path | None
+    record: Path | None = None
+    tamper_map: Path | None = None
+    settings: dict = field(default_factory=dict)
+    force: bool = False
+
+
+def plan_embedding(inputs, out_dir, *, force=False, allow_float32=False, **settings) -> list[EmbedJob]:
+    """One :class:`EmbedJob` per input, writing a file of the same name into ``out_dir``.
+
+    Creates ``out_dir`` (not its parents) when missing. ``settings`` go to :func:`meshmark.embed`.
+
+    Raises
+    ------
+    CatalogueError
+        Two inputs of the same file name, or an output or record that would replace an input.
+        Existing outputs are refused file by file (without ``force``), like for one file.
+    """
+    inputs = [Path(p) for p in inputs]
+    out_dir = Path(out_dir)
+    outputs = _outputs_in(out_dir, inputs)
+    _refuse_replacing(inputs, outputs + [record_path_for(o) for o in outputs])
+    _prepare_folder(out_dir, "output folder")
+    return [EmbedJob(source, output, dict(settings), force, allow_float32) for source, output in zip(inputs, outputs)]
+
+
+def plan_detection(suspects, original=None, *, record=None, tamper_dir=None, force=False,
+                   **settings) -> list[DetectJob | Failure]:
+    """One :class:`DetectJob` per suspect, or a :class:`Failure` when its original or record
+    cannot be found.
+
+    Parameters
+    ----------
+    suspects : list of path
+    original : path, optional
+        A mesh file (every suspect against it) or a folder, where a suspect's original is the
+        file of the same name (as a catalogue embedding writes it), else the only mesh file of the
+        same stem (a copy converted to another format). None for blind schemes.
+    record : path, optional
+        A record file (for every suspect) or a folder holding ``NAME.meshmark.json`` for the
+        suspect's file name or, failing that, the original's (the watermarked copy's name when a
+        catalogue embedding made it). None: the record beside each suspect, if any, as for one file.
+    tamper_dir : path, optional
+        Folder for tamper maps, ``SUSPECT_NAME.tamper.ply`` (created when missing).
+    **settings
+        :func:`meshmark.detect` keyword arguments.
+    """
+    suspects = [Path(p) for p in suspects]
+    original = None if original is None else Path(original)
+    record = None if record is None else Path(record)
+    if original is not None and not original.exists():
+        raise CatalogueError(f"{original}: no such original file or folder")
+    if record is not None and not record.exists():
+        raise CatalogueError(f"{record}: no such record file or folder")
+    originals = _MeshFolder(original) if original is not None and original.is_dir() else None
+    maps = [None] * len(suspects)
+    if tamper_dir is not None:
+        maps = _outputs_in(Path(tamper_dir), suspects, TAMPER_MAP_SUFFIX)
+        _refuse_replacing(suspects + ([original] if original and not originals else []), maps)
+        _prepare_folder(Path(tamper_dir), "tamper map folder")
+    plan = []
+    for suspect, tamper_map in zip(suspects, maps):
+        try:
+            its_original = originals.match(suspect) if originals else original
+            its_record = _record_in(record, suspect, its_original) if record is not None and record.is_dir() else record
+        except MeshmarkError as error:
+            plan.append(Failure(str(suspect), _one_line_naming(error, suspect)))
+            continue
+        plan.append(DetectJob(suspect, its_original, its_record, tamper_map, dict(settings), force))
+    return plan
+
+
+class _MeshFolder:
+    """The mesh files of a folder, looked up by file name, then by stem."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self.files = sorted(p for p in folder.iterdir() if _is_mesh_file(p))
+        self.by_name = {p.name: p for p in self.files}
+
+    def match(self, suspect: Path) -> Path:
+        if suspect.name in self.by_name:
+            return self.by_name[suspect.name]
+        same_stem = [p for p in self.files if p.stem == suspect.stem]
+        if len(same_stem) == 1:
+            return same_stem[0]
+        if same_stem:
+            names = ", ".join(p.name for p in same_stem)
+            raise CatalogueError(f"{suspect}: several possible originals in {self.folder} ({names}); "
+                                 "check this one against its original file")
+        raise CatalogueError(f"{suspect}: no original named {suspect.name} or {suspect.stem}.* in {self.folder}")
+
+
+def _record_in(folder: Path, suspect: Path, original: Path | None) -> Path:
+    names = [suspect.name] + ([original.name] if original is not None and original.name != suspect.name else [])
+    for name in names:
+        candidate = record_path_for(folder / name)
+        if candidate.is_file():
+            return candidate
+    tried = " or ".join(record_path_for(name).name for name in names)
+    raise CatalogueError(f"{suspect}: no record {tried} in {folder}")
+
+
+def embed_file(job: EmbedJob, key) -> dict | Failure:
+    """Run one :class:`EmbedJob`: the result as :func:`meshmark.embed`'s ``to_dict`` plus the
+    input, output and record paths and any warnings; or a :class:`Failure`."""
+
+    def work():
+        # Refuse a finished output before the work, not after it (re-running a catalogue).
+        for path in (job.output, record_path_for(job.output)):
+            if path.exists() and not job.force:
+                raise MeshFileError(path, "exists; use --force to overwrite")
+        mesh = meshio.load_mesh(job.source)
+        result = api.embed(mesh, key, **job.settings)
+        written = result.save(job.output, force=job.force, allow_float32=job.allow_float32)
+        return {"input": str(job.source), "output": str(job.output), "record_path": str(written), **result.to_dict()}
+
+    return _guarded(job.source, work)
+
+
+def detect_file(job: DetectJob, key) -> dict | Failure:
+    """Run one :class:`DetectJob`: the result as :meth:`meshmark.Detection.to_dict` plus the
+    suspect, original, record and tamper map paths; or a :class:`Failure`."""
+
+    def work():
+        if job.tamper_map is not None and job.tamper_map.exists() and not job.force:
+            raise MeshFileError(job.tamper_map, "exists; use --force to overwrite")
+        report = api.detect(str(job.suspect), None if job.original is None else str(job.original), key,
+                            record=None if job.record is None else str(job.record), **job.settings)
+        if job.tamper_map is not None:
+            report.write_tamper_map(job.tamper_map, force=job.force)
+        paths = {"input": str(job.suspect), "original": _text(job.original), "record_path": _text(job.record),
+                 "tamper_map": _text(job.tamper_map)}
+        return {**paths, **report.to_dict()}
+
+    return _guarded(job.suspect, work)
+
+
+def _text(path):
+    return None if path is None else str(path)
+
+
+def _guarded(source, work) -> dict | Failure:
+    """Run ``work``; any error becomes a Failure, so one bad file cannot stop a batch."""
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = work()
+    except Exception as error:  # noqa: BLE001 - every error of one file is that file's failure
+        message = _one_line_naming(error, source)
+        if not isinstance(error, MeshmarkError):
+            message = f"internal error: {error.__class__.__name__}: {message}"
+        return Failure(str(source), message, traceback.format_exc() if os.environ.get("MESHMARK_DEBUG") else None)
+    notes = [str(w.message) for w in caught]
+    if notes:
+        result["warnings"] = result.get("warnings", []) + notes
+    return _plain(result)
+
+
+def _one_line_naming(error, source) -> str:
+    text = " ".join(str(error).split()) or error.__class__.__name__
+    # A MeshFileError names its file already (the input, or the output it refused).
+    return text if isinstance(error, MeshFileError) or str(source) in text else f"{source}: {text}"
+
+
+def _plain(value):
+    """Built-in types only (numpy scalars and arrays become numbers and lists), so that results
+    pickle anywhere and compare exactly."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy scalar or array
+        return _plain(value.tolist())
+    if isinstance(value, os.PathLike):
+        return str(value)
+    return value
+
+
+# --------------------------------------------------------------------------- running
+
+
+@dataclass
+class BatchReport:
+    """The outcome of :func:`run`: results and failures, each in input order."""
+
+    results: list
+    failures: list
+    backend: str
+    workers: int
+    seconds: float
+
+    @property
+    def total(self) -> int:
+        return len(self.results) + len(self.failures)
+
+    def to_dict(self):
+        return {
+            "results": self.results,
+            "failures": [f.to_dict() for f in self.failures],
+            "summary": {"files": self.total, "succeeded": len(self.results), "failed": len(self.failures),
+                        "backend": self.backend, "workers": self.workers, "seconds": self.seconds},
+        }
+
+
+def run(function, items, key, executor, *, progress=None) -> BatchReport:
+    """Run ``function(job, key)`` for every job of ``items`` on ``executor``.
+
+    Parameters
+    ----------
+    function : :func:`embed_file` or :func:`detect_file`
+    items : list of jobs, possibly with :class:`Failure` entries (from :func:`plan_detection`),
+        which are reported as they are.
+    key : str, bytes or Key
+        Stretched once here, not in every worker.
+    executor : Executor
+        From :func:`make_executor`.
+    progress : callable, optional
+        Called with each job's result or Failure as it finishes (in completion order).
+    """
+    started = time.perf_counter()
+    key = as_key(key)
+    items = list(items)
+    outcomes = [item if isinstance(item, Failure) else None for item in items]
+    jobs = [(i, item) for i, item in enumerate(items) if not isinstance(item, Failure)]
+    report = progress or (lambda outcome: None)
+    for failure in (o for o in outcomes if o is not None):
+        report(failure)
+    for index, outcome in executor.run(function, [job for _, job in jobs], key):
+        outcomes[jobs[index][0]] = outcome
+        report(outcome)
+    return BatchReport(
+        results=[o for o in outcomes if not isinstance(o, Failure)],
+        failures=[o for o in outcomes if isinstance(o, Failure)],
+        backend=executor.name,
+        workers=executor.workers,
+        seconds=time.perf_counter() - started,
+    )
+
+
+class Executor(abc.ABC):
+    """Runs ``function(job, *shared)`` for many jobs; use as a context manager (or ``close()``).
+
+    Subclasses registered with :func:`register_backend` implement :meth:`run`.
+    """
+
+    name = "?"
+    workers = 1
+
+    @abc.abstractmethod
+    def run(self, function, jobs, *shared):
+        """Yield ``(index of the job, outcome)`` as each job finishes, in any order. A job whose
+        worker could not run it yields a :class:`Failure`."""
+
+    def close(self):
+        """Release workers and connections."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+_BACKENDS: dict[str, type[Executor]] = {}
+
+
+def register_backend(name):
+    """Class decorator: make an :class:`Executor` available to :func:`make_executor` as ``name``."""
+
+    def add(cls):
+        cls.name = name
+        _BACKENDS[name] = cls
+        return cls
+
+    return add
+
+
+def backend_names():
+    return sorted(_BACKENDS)
+
+
+def make_executor(name="processes", **options) -> Executor:
+    """An executor by backend name: ``serial``, ``processes`` (``workers=``) or ``dask``
+    (``address=``)."""
+    if name not in _BACKENDS:
+        raise CatalogueError(f"unknown backend {name!r}; known: {', '.join(backend_names())}")
+    return _BACKENDS[name](**options)
+
+
+def _failure_of_worker(job, error) -> Failure:
+    source = getattr(job, "source", None) or getattr(job, "suspect", "?")
+    text = " ".join(str(error).split()) or error.__class__.__name__
+    return Failure(str(source), f"{source}: the worker could not run this job ({error.__class__.__name__}: {text})")
+
+
+@register_backend("serial")
+class SerialExecutor(Executor):
+    """Every job in this process, one after the other."""
+
+    def run(self, function, jobs, *shared):
+        for index, job in enumerate(jobs):
+            yield index, function(job, *shared)
+
+
+@register_backend("processes")
+class ProcessExecutor(Executor):
+    """A local pool of worker processes, ``workers`` of them (default: every available core).
+
+    Each worker gets ``cores // workers`` threads for BLAS and OpenMP: the variables in
+    ``THREAD_LIMIT_VARIABLES`` are set for the pool's lifetime (unless already set), because
+    those libraries read them once, when numpy is imported. Workers are forked from a
+    ``forkserver`` that imported meshmark once (``spawn`` where there is none, e.g. Windows):
+    never from the caller itself, whose live threads (tqdm's monitor, BLAS pools, embree) can
+    leave a forked child hanging on a lock. A forkserver already started by other code keeps
+    the environment it started with.
+    """
+
+    def __init__(self, workers=None, start_method=None):
+        self.workers = int(workers or available_cores())
+        if self.workers < 1:
+            raise CatalogueError(f"workers must be at least 1, got {workers}")
+        self.start_method = start_method or DEFAULT_START_METHOD
+        self._pool = None
+        self._saved_environment = None
+
+    def _start(self, jobs):
+        if self._pool is not None:
+            return
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.workers = min(self.workers, max(jobs, 1))  # no idle processes for a small batch
+        threads = str(max(1, available_cores() // self.workers))
+        self._saved_environment = {name: os.environ.get(name) for name in THREAD_LIMIT_VARIABLES}
+        for name in THREAD_LIMIT_VARIABLES:
+            os.environ.setdefault(name, threads)
+        context = multiprocessing.get_context(self.start_method)
+        if self.start_method == "forkserver":
+            # The server imports meshmark once; each worker is a fork of it, not a fresh import.
+            context.set_forkserver_preload([__name__])
+        self._pool = ProcessPoolExecutor(self.workers, mp_context=context)
+
+    def run(self, function, jobs, *shared):
+        from concurrent.futures import as_completed
+
+        jobs = list(jobs)
+        if not jobs:
+            return
+        self._start(len(jobs))
+        futures = {self._pool.submit(function, job, *shared): index for index, job in enumerate(jobs)}
+        try:
+            for future in as_completed(futures):
+                index = futures[future]
+                try:
+                    yield index, future.result()
+                except Exception as error:  # noqa: BLE001 - a worker died (out of memory?) or could not unpickle
+                    yield index, _failure_of_worker(jobs[index], error)
+        finally:
+            for future in futures:
+                future.cancel()
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self._saved_environment is not None:
+            for name, value in self._saved_environment.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
+            self._saved_environment = None
+
+
+@register_backend("dask")
+class DaskExecutor(Executor):
+    """Jobs on a ``dask.distributed`` cluster: ``address`` of its scheduler (``tcp://host:8786``).
+
+    Every worker needs meshmark installed and the files at the same paths (a shared file
+    system). The key is sent to the workers once, so use a cluster you trust (with TLS across
+    machines). Dask's nannies already limit BLAS and OpenMP to one thread per worker thread;
+    start workers with ``--nthreads 1`` and one process per core (``--nworkers N``).
+    """
+
+    def __init__(self, address, timeout=10):
+        try:
+            from distributed import Client
+        except ImportError:
+            raise CatalogueError(f"running on a Dask cluster needs dask.distributed: {CLUSTER_INSTALL_HINT}") from None
+        try:
+            self._client = Client(address, timeout=timeout, set_as_default=False)
+        except (OSError, TimeoutError, ValueError) as error:
+            raise CatalogueError(f"cannot reach the Dask scheduler at {address}: {' '.join(str(error).split())}") from None
+        self.address = address
+        self.workers = max(1, sum(self._client.nthreads().values()))
+
+    def run(self, function, jobs, *shared):
+        from distributed import as_completed
+
+        jobs = list(jobs)
+        if not jobs:
+            return
+        # Send the shared arguments (the key) once, not with every job.
+        scattered = [self._client.scatter(value, broadcast=True, hash=False) for value in shared]
+        futures = [self._client.submit(function, job, *scattered, pure=False) for job in jobs]
+        index_of = {future.key: index for index, future in enumerate(futures)}
+        try:
+            for future in as_completed(futures, loop=self._client.loop):
+                index = index_of[future.key]
+                try:
+                    yield index, future.result()
+                except Exception as error:  # noqa: BLE001 - the worker died or could not import meshmark
+                    yield index, _failure_of_worker(jobs[index], error)
+                future.release()
+        finally:
+            self._client.cancel(futures)
+
+    def close(self):
+        self._client.close()
