@@ -1,7 +1,9 @@
 """Benchmark of the BNBW transform: knots, matrices, analysis and synthesis timed separately.
 
-Run: python benchmarks/transform.py [--sizes 1000,10000,100000,1000000] [--repeat 5]
-Prints a Markdown table (median seconds over the repeats) for order 4 and 3 levels.
+Run: python benchmarks/transform.py [--sizes 1000,10000,100000,1000000] [--repeat 5] [--sections 1]
+Prints a Markdown table (median seconds over the repeats) for order 4 and 3 levels. With
+``--sections S`` each size is split into S sequences of nearly equal length, transformed together
+by one ``bnbw.Bases`` (as the mesh scheme does with its sections).
 """
 import argparse
 import platform
@@ -22,22 +24,32 @@ def median_time(function, repeat):
     return float(np.median(times)), result
 
 
+def build(knots, order, levels):
+    """A basis with every operator built (Bases builds Q and the Cholesky factors on first use)."""
+    basis = bnbw.Bases(knots, order, levels)
+    for step in basis._levels:
+        step.q_entries, step.p_cholesky, step.q_cholesky
+    return basis
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1000,10000,100000,1000000")
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--order", type=int, default=4)
     parser.add_argument("--levels", type=int, default=3)
+    parser.add_argument("--sections", type=int, default=1)
     args = parser.parse_args()
-    print(f"order {args.order}, {args.levels} levels, median of {args.repeat}; "
+    print(f"order {args.order}, {args.levels} levels, {args.sections} sequence(s), median of {args.repeat}; "
           f"{platform.processor() or platform.machine()}, numpy {np.__version__}\n")
     print("| values | knots (s) | matrices (s) | analysis (s) | synthesis (s) | total (s) | max rel. error |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     rng = np.random.default_rng(0)
     for n in (int(s) for s in args.sizes.split(",")):
-        values = np.sort(rng.lognormal(size=n))
-        t_knots, knots = median_time(lambda: bnbw.hartley_judd(values, args.order), args.repeat)
-        t_build, basis = median_time(lambda: bnbw.basis(knots, args.order, args.levels), args.repeat)
+        parts = [np.sort(part) for part in np.array_split(rng.lognormal(size=n), args.sections)]
+        values = np.concatenate(parts)
+        t_knots, knots = median_time(lambda: [bnbw.hartley_judd(part, args.order) for part in parts], args.repeat)
+        t_build, basis = median_time(lambda: build(knots, args.order, args.levels), args.repeat)
         t_analysis, coeffs = median_time(lambda: basis.analyze(values), args.repeat)
         t_synthesis, back = median_time(lambda: basis.synthesize(coeffs), args.repeat)
         error = np.abs(back - values).max() / np.abs(values).max()

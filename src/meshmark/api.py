@@ -31,6 +31,7 @@ from .errors import MeshFileError, ParameterError, RecordError
 from .keys import as_key
 from .record import check_record, load_record, make_record, mesh_hash, record_path_for, verify_record
 from .registration import register
+from .smoothing import cancel_smoothing
 
 DEFAULT_FALSE_ALARM = 1e-6
 FLOAT32_SUFFIXES = (".stl", ".glb")
@@ -85,17 +86,31 @@ class _Welded:
     faces: np.ndarray
     inverse: np.ndarray  # welded index of every original vertex
 
+    def merge(self, vertices):
+        """Per welded vertex, the mean of the rows of ``vertices`` that it merged (``vertices``
+        has the unwelded mesh's rows, e.g. a copy whose seams have come apart)."""
+        counts = np.bincount(self.inverse, minlength=len(self.vertices))[:, None]
+        merged = np.stack([np.bincount(self.inverse, weights=vertices[:, axis], minlength=len(self.vertices))
+                           for axis in range(3)], axis=1)
+        return merged / counts
+
     @classmethod
     def of(cls, vertices, faces):
         # Exact duplicates share their bit pattern: group rows by a hash of their bytes, then
         # confirm equality, which is much faster than np.unique(axis=0) on millions of rows.
         bits = np.ascontiguousarray(vertices).view(np.uint64)
         keys = (bits[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)) ^ bits[:, 2]
+        # Most meshes have no duplicates, which a plain sort shows several times faster than the
+        # stable argsort that grouping needs.
+        ordered = np.sort(keys)
+        if not np.any(ordered[1:] == ordered[:-1]):
+            return cls(vertices, faces, np.arange(len(vertices)))
         order = np.argsort(keys, kind="stable")
         same_key = keys[order][1:] == keys[order][:-1]
-        same_row = same_key & np.all(vertices[order][1:] == vertices[order][:-1], axis=1)
-        if not same_key.any():
-            return cls(vertices, faces, np.arange(len(vertices)))
+        # Confirm equality only where the keys agree.
+        pair = np.flatnonzero(same_key)
+        same_row = np.zeros_like(same_key)
+        same_row[pair] = np.all(vertices[order[pair + 1]] == vertices[order[pair]], axis=1)
         if np.any(same_key & ~same_row):  # a hash collision: fall back to the exact method
             return cls._by_sorting(vertices, faces)
         # Each group's representative is its first row in file order (the stable sort keeps it).
@@ -425,14 +440,22 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
 
     started = time.perf_counter()
     step("register")
-    suspect_vertices = suspect_mesh.vertices
+    suspect_vertices, suspect_faces = suspect_mesh.vertices, suspect_mesh.faces
     reg_report = {"rotation_degrees": 0.0, "scale": 1.0, "translation": [0.0, 0.0, 0.0], "rms": None, "overlap": None}
     if not np.ptp(suspect_mesh.vertices, axis=0).any():
         raise MeshFileError(suspect_mesh.name, "has no extent: all its vertices coincide")
+    seams_cancelled = None
+    reference = (welded.vertices, welded.faces) if welded is not None else None
+    seamed = (welded is not None and not chosen.blind and len(welded.vertices) < len(original_mesh.vertices)
+              and len(suspect_vertices) == len(original_mesh.vertices) and np.array_equal(suspect_faces, original_mesh.faces))
+    if seamed:
+        # A copy with the file's own connectivity, seams and all (a smoothing opens seams the
+        # welded mesh does not have): register it and fit its smoothing on the file's mesh.
+        reference = (original_mesh.vertices, original_mesh.faces)
     # A blind scheme reads the suspect as it is (its features are invariant to similarity).
     if registration and welded is not None and not chosen.blind:
-        reg = register(suspect_mesh.vertices, suspect_mesh.faces, welded.vertices, welded.faces)
-        suspect_vertices = reg.transform.apply(suspect_mesh.vertices)
+        reg = register(suspect_vertices, suspect_faces, *reference)
+        suspect_vertices = reg.transform.apply(suspect_vertices)
         reg_report = {
             "rotation_degrees": float(reg.transform.angle_degrees),
             "scale": float(reg.transform.scale),
@@ -440,14 +463,21 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
             "rms": float(reg.rms),
             "overlap": float(reg.overlap),
         }
+    if seamed:
+        fit = cancel_smoothing(suspect_vertices, original_mesh.vertices, original_mesh.faces)
+        seams_cancelled = fit.explained if fit.applied else None
+        # ... then weld it as the original was, to be read vertex by vertex.
+        suspect_vertices, suspect_faces = welded.merge(fit.vertices), welded.faces
     timing["register"] = time.perf_counter() - started
 
     started = time.perf_counter()
     step("resample and decode")
-    extraction = chosen.extract(suspect_vertices, suspect_mesh.faces,
+    extraction = chosen.extract(suspect_vertices, suspect_faces,
                                 welded.vertices if welded else None, welded.faces if welded else None,
                                 key, n_bits, params, expected_bits=expected)
     timing.update({f"extract_{k}": v for k, v in extraction.timing.items()})
+    if seams_cancelled is not None:
+        extraction.findings.setdefault("smoothing_cancelled", {})["file vertices"] = seams_cancelled
     bits = extraction.bits
     decoded_message, message_ok = payloads.decode_message(key, bits) if kind == "message" else (None, None)
     needed = statistics.bits_needed(n_bits, false_alarm)

@@ -184,6 +184,8 @@ class Grid:
 
 PAPER_MESHES = ("bunny", "horse", "venus_head", "dragon_10k")
 # Every shared mesh that loads: the 64-bit ones first, then those under 12,000 vertices (16 bits).
+# The meshes the robustness targets name: 64 bits on the first three, 16 on the small ones.
+TARGET_MESHES = ("bunny", "horse", "venus_head", "dragon_10k", "fandisk", "spot", "teapot")
 COMPARE_MESHES = ("bunny", "horse", "venus_head", "dragon", "dragon_10k", "fandisk", "teapot", "bunny_lowres", "spot")
 # The protocol of Wang, Lavoue, Denis and Baskurt (2010).
 BENCHMARK_ATTACKS = (
@@ -222,6 +224,16 @@ GRIDS = {
         schemes=("bnbw", "cho2007"),
         description="bnbw (additive) beside cho2007 at the same measured distortion (MRMS 1e-4 of the bbox "
                     "diagonal), every shared mesh, the benchmark's attacks, timings from the same run.",
+    ),
+    "targets": Grid(
+        "targets",
+        TARGET_MESHES,
+        (none_case(), simplify_case(0.7), crop_case(0.7, 0.003), noise_case(0.005), smooth_case(50),
+         quantize_case(8), subdivide_case("loop"), similarity_case(), reorder_case()),
+        (("additive", "mrms=1e-4"),),
+        trials=3,
+        description="The robustness issue's targets: the meshes it names, its attacks, the additive mode at the MRMS "
+                    "budget, three trials.",
     ),
     "ci": Grid(
         "ci",

@@ -17,6 +17,13 @@ column ``j`` of ``Q`` is the null vector of the ``(k + 1)``-row window of ``P.T`
 scale; it is normalised to unit length with a positive last entry), and both Gram matrices are
 factorised by banded Cholesky.
 
+Many sequences of different lengths (one per section of a mesh) are transformed at once by
+:class:`Bases`: packed end to end, their operators are block diagonal, so one batch of whole-array
+operations builds and applies them all, with the same results as one sequence at a time. Only
+what is used is built: reading or writing only the coarsest details (:meth:`Bases.analyze_detail`,
+:meth:`Bases.synthesize_detail`) needs ``Q`` at the coarsest level alone, and synthesis needs no
+Cholesky factor, so the cost hardly grows with the number of levels.
+
 Examples
 --------
 >>> import numpy as np
@@ -31,7 +38,7 @@ True
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg
@@ -46,6 +53,7 @@ __all__ = [
     "min_length",
     "basis",
     "Basis",
+    "Bases",
 ]
 
 MIN_ORDER = 2
@@ -147,26 +155,70 @@ def coarsen(knots, order=4):
     return np.concatenate([knots[:order], interior[1::2], knots[-order:]])
 
 
-@dataclass(frozen=True)
-class _Level:
-    """One analysis step between a fine and a coarse knot vector, in banded form.
+def _starts(lengths):
+    """First index of each of several sequences packed end to end."""
+    return np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
 
-    Entries are stored one contiguous vector per band position, so every operation is a handful
-    of whole-array numpy operations.
+
+def _coarsen_packed(fine, n_fine, order):
+    """:func:`coarsen` of several knot vectors packed end to end (vector ``s`` holds
+    ``n_fine[s] + order`` knots). Returns the packed coarse knots and the coarse lengths."""
+    pieces = np.split(fine, np.cumsum(n_fine + order)[:-1])
+    coarse = [np.concatenate([k[:order], k[order:-order][1::2], k[-order:]]) for k in pieces]
+    return np.concatenate(coarse), order + (n_fine - order) // 2
+
+
+class _Level:
+    """One analysis step of one or more sequences packed end to end, in banded form.
+
+    The operators of packed sequences are block diagonal, so one set of whole-array numpy
+    operations serves all sequences at once. Entries are stored one contiguous vector per band
+    position. Only ``P`` is built up front: ``Q`` and the two Cholesky factors are built on first
+    use, because reading or writing only the coarsest details needs ``Q`` at that level alone and
+    no factor at all for synthesis.
+
+    Parameters
+    ----------
+    coarse, fine : ndarray
+        Packed knot vectors, ``coarse`` the packed :func:`coarsen` of ``fine``.
+    n_fine, n_coarse : ndarray of int
+        Number of values of each sequence on the fine and on the coarse knots.
+    order : int
     """
 
-    order: int
-    n_fine: int
-    n_coarse: int
-    p_entries: np.ndarray  # (order, n_fine): P[i, p_first[i] + c] = p_entries[c, i]
-    p_first: np.ndarray  # (n_fine,)
-    q_entries: np.ndarray  # (order + 1, n_detail): Q[2j + a, j] = q_entries[a, j]
-    p_cholesky: np.ndarray  # lower banded Cholesky factor of P.T P
-    q_cholesky: np.ndarray  # lower banded Cholesky factor of Q.T Q
+    def __init__(self, coarse, fine, n_fine, n_coarse, order):
+        self.order = order
+        self.n_fine = int(n_fine.sum())
+        self.n_coarse = int(n_coarse.sum())
+        self.p_entries, self.p_first = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order)
+        # P[i, p_first[i] + c] = p_entries[c, i]; column j of Q covers fine rows
+        # window[j] .. window[j] + order: Q[window[j] + a, j] = q_entries[a, j].
+        n_detail = n_fine - n_coarse
+        sequence = np.repeat(np.arange(len(n_fine)), n_detail)
+        local = np.arange(len(sequence)) - _starts(n_detail)[sequence]
+        self.window = _starts(n_fine)[sequence] + 2 * local
+        self.remaining = n_detail[sequence] - 1 - local  # later windows of the same sequence
+        # A window in the middle of the longest sequence shows the typical index pattern.
+        longest = int(np.argmax(n_detail))
+        self.typical = int(_starts(n_detail)[longest] + n_detail[longest] // 2)
 
     @property
     def n_detail(self):
         return self.n_fine - self.n_coarse
+
+    @cached_property
+    def q_entries(self):
+        return _detail_columns(self.p_entries, self.p_first, self.window, self.typical, self.order)
+
+    @cached_property
+    def p_cholesky(self):
+        gram = _banded_gram_p(self.p_entries, self.p_first, self.n_coarse, self.order)
+        return scipy.linalg.cholesky_banded(gram, lower=True, check_finite=False)
+
+    @cached_property
+    def q_cholesky(self):
+        gram = _banded_gram_q(self.q_entries, self.remaining, self.order)
+        return scipy.linalg.cholesky_banded(gram, lower=True, check_finite=False)
 
     def p_matrix(self):
         k = self.order
@@ -181,7 +233,7 @@ class _Level:
     def q_matrix(self):
         k = self.order
         m = self.n_detail
-        rows = 2 * np.arange(m)[:, None] + np.arange(k + 1)
+        rows = self.window[:, None] + np.arange(k + 1)
         indptr = np.arange(0, m * (k + 1) + 1, k + 1)
         q = scipy.sparse.csc_matrix(
             (self.q_entries.T.ravel(), rows.ravel(), indptr), shape=(self.n_fine, m)
@@ -204,50 +256,55 @@ class _Level:
 
     def q_times(self, detail):
         out = np.zeros(self.n_fine)
-        m = self.n_detail
         for a in range(self.order + 1):
-            out[a : a + 2 * m : 2] += self.q_entries[a] * detail
+            out[self.window + a] += self.q_entries[a] * detail
         return out
 
     def q_transpose_times(self, fine):
-        m = self.n_detail
-        out = np.zeros(m)
+        out = np.zeros(self.n_detail)
         for a in range(self.order + 1):
-            out += self.q_entries[a] * fine[a : a + 2 * m : 2]
+            out += self.q_entries[a] * fine[self.window + a]
         return out
 
-    def analyze(self, fine):
-        coarse = scipy.linalg.cho_solve_banded(
+    def coarse(self, fine):
+        """Coarse coefficients of the fine sequence: ``(P.T P) coarse = P.T fine``."""
+        return scipy.linalg.cho_solve_banded(
             (self.p_cholesky, True), self.p_transpose_times(fine), check_finite=False
         )
-        detail = scipy.linalg.cho_solve_banded(
+
+    def detail(self, fine):
+        """Detail coefficients of the fine sequence: ``(Q.T Q) detail = Q.T fine``."""
+        return scipy.linalg.cho_solve_banded(
             (self.q_cholesky, True), self.q_transpose_times(fine), check_finite=False
         )
-        return coarse, detail
 
     def synthesize(self, coarse, detail):
         return self.p_times(coarse) + self.q_times(detail)
 
 
-def _knot_insertion_rows(coarse, fine, order):
+def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     """Non-zeros of each row of the knot-insertion matrix P, by the Oslo algorithm.
 
     Row ``i`` holds the discrete B-splines of the coarse knots at the fine knots
     ``fine[i + 1 .. i + order - 1]`` (a product of ``order - 1`` small recurrence matrices),
-    computed for all rows at once. Returns ``(entries (order, n_fine), first column (n_fine,))``.
+    computed for all rows of all packed sequences at once. Returns
+    ``(entries (order, n_fine), first column (n_fine,))`` in packed numbering.
     """
     degree = order - 1
-    n_coarse = len(coarse) - order
-    n_fine = len(fine) - order
+    sequence = np.repeat(np.arange(len(n_fine)), n_fine)
+    rows = np.arange(len(sequence))
+    local = rows - _starts(n_fine)[sequence]
     # mu[i]: the coarse knot interval holding fine[i]. Coarsening keeps the odd-numbered interior
     # knots, so it is known in closed form (no search).
-    rows = np.arange(n_fine)
-    mu = np.clip(degree + np.maximum(rows - order + 1, 0) // 2, degree, n_coarse - 1)
+    mu = np.clip(degree + np.maximum(local - order + 1, 0) // 2, degree, n_coarse[sequence] - 1)
+    # Sequence s's knots follow the order + n knots of each sequence before it.
+    coarse_knot = mu + (_starts(n_coarse) + order * np.arange(len(n_coarse)))[sequence]
+    fine_knot = rows + order * sequence
     # Coarse knots around each row's interval, gathered once: nearby[j] = coarse[mu + j - degree + 1].
-    nearby = [coarse[mu + j] for j in range(1 - degree, degree + 1)]
-    alpha = [np.ones(n_fine)]
+    nearby = [coarse[coarse_knot + j] for j in range(1 - degree, degree + 1)]
+    alpha = [np.ones(len(rows))]
     for r in range(1, degree + 1):
-        x = fine[r : r + n_fine]
+        x = fine[fine_knot + r]
         grown = [None] * (r + 1)
         for position, rho in enumerate(range(1 - r, 1)):
             left = nearby[rho + degree - 1]
@@ -256,34 +313,34 @@ def _knot_insertion_rows(coarse, fine, order):
             grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
             grown[position + 1] = share
         alpha = grown
-    return np.stack(alpha), mu - degree
+    return np.stack(alpha), mu - degree + _starts(n_coarse)[sequence]
 
 
-def _detail_columns(p_entries, p_first, n_detail, order):
-    """Columns of Q: for each window of ``order + 1`` fine rows starting at ``2j``, the unit null
-    vector of that window of ``P.T`` (``order`` coarse columns by ``order + 1`` rows), oriented
-    with a positive last entry. Returns ``(order + 1, n_detail)``."""
+def _detail_columns(p_entries, p_first, window, typical_window, order):
+    """Columns of Q: for each window of ``order + 1`` fine rows starting at ``window[j]``, the
+    unit null vector of that window of ``P.T`` (``order`` coarse columns by ``order + 1`` rows),
+    oriented with a positive last entry. Returns ``(order + 1, n_detail)``."""
     k = order
-    m = n_detail
+    m = len(window)
     # Oslo rows may start with exact zeros, so a window begins at its first row's first non-zero.
-    first_rows = p_entries[:, 0 : 2 * m : 2]
-    start = p_first[0 : 2 * m : 2] + np.argmax(first_rows != 0, axis=0)
-    # Row 2j + a of window j holds window column c in its entry c - offset[a, j]. The offsets
-    # follow the index pattern of the knots, the same for every window away from the ends, so
-    # the typical windows are read with strided slices and only the few others are gathered.
-    offset = np.stack([p_first[a : a + 2 * m : 2] for a in range(k + 1)]) - start
-    typical = offset[:, m // 2]
+    start = p_first[window] + np.argmax(np.take(p_entries, window, axis=1) != 0, axis=0)
+    # Row window + a holds window column c in its entry c - offset[a, j]. The offsets follow
+    # the index pattern of the knots, the same for every window away from the ends, so the
+    # typical windows are read straight from the rows and only the few others are gathered.
+    offset = np.stack([p_first[window + a] for a in range(k + 1)]) - start
+    typical = offset[:, typical_window]
     odd = np.flatnonzero(np.any(offset != typical[:, None], axis=0))
-    # system[c][a][j] = P[2j + a, start_j + c]: per window, k equations in k + 1 unknowns.
+    # system[c][a][j] = P[window_j + a, start_j + c]: per window, k equations in k + 1 unknowns.
     system = [[None] * (k + 1) for _ in range(k)]
     for a in range(k + 1):
-        rows = slice(a, a + 2 * m, 2)
+        entries = np.take(p_entries, window + a, axis=1)  # a fresh array: its rows become system rows
         shift = np.arange(k)[:, None] - offset[a, odd]
-        picked = np.take_along_axis(p_entries[:, rows][:, odd], np.clip(shift, 0, k - 1), axis=0)
+        picked = np.take_along_axis(entries[:, odd], np.clip(shift, 0, k - 1), axis=0)
         picked[(shift < 0) | (shift >= k)] = 0.0
         for c in range(k):
             entry = c - typical[a]
-            system[c][a] = p_entries[entry, rows].copy() if 0 <= entry < k else np.zeros(m)
+            system[c][a] = entries[entry] if 0 <= entry < k else np.zeros(m)
+        for c in range(k):
             system[c][a][odd] = picked[c]
     # Gaussian elimination with partial pivoting, all windows at once.
     for c in range(k):
@@ -303,8 +360,12 @@ def _detail_columns(p_entries, p_first, n_detail, order):
     for c in range(k - 1, -1, -1):
         total = sum(system[c][a] * null[a] for a in range(c + 1, k + 1))
         null[c] = -total / system[c][c]
-    null = np.stack(null)
-    return null / np.sqrt(np.einsum("ij,ij->j", null, null))
+    # Row by row, so that a window's norm does not depend on how many windows are batched
+    # (einsum sums a single column in another order).
+    squares = null[0] * null[0]
+    for a in range(1, k + 1):
+        squares = squares + null[a] * null[a]
+    return np.stack(null) / np.sqrt(squares)
 
 
 def _banded_gram_p(p_entries, p_first, n_coarse, order):
@@ -319,32 +380,143 @@ def _banded_gram_p(p_entries, p_first, n_coarse, order):
     return bands
 
 
-def _banded_gram_q(q_entries, order):
-    """Lower banded form of Q.T Q: columns j and j + d overlap on order + 1 - 2d fine rows."""
+def _banded_gram_q(q_entries, remaining, order):
+    """Lower banded form of Q.T Q: columns j and j + d overlap on order + 1 - 2d fine rows when
+    they belong to the same packed sequence (``remaining[j] >= d``), and not at all otherwise."""
     k = order
     m = q_entries.shape[1]
     bands = np.zeros((k // 2 + 1, m))
     for d in range(min(k // 2 + 1, m)):
+        same = remaining[: m - d] >= d
         for a in range(2 * d, k + 1):
-            bands[d, : m - d] += q_entries[a, : m - d] * q_entries[a - 2 * d, d:]
+            bands[d, : m - d] += q_entries[a, : m - d] * q_entries[a - 2 * d, d:] * same
     return bands
 
 
-def _build_level(coarse, fine, order):
-    p_entries, p_first = _knot_insertion_rows(coarse, fine, order)
-    n_fine = len(fine) - order
-    n_coarse = len(coarse) - order
-    q_entries = _detail_columns(p_entries, p_first, n_fine - n_coarse, order)
-    p_cholesky = scipy.linalg.cholesky_banded(
-        _banded_gram_p(p_entries, p_first, n_coarse, order), lower=True, check_finite=False
-    )
-    q_cholesky = scipy.linalg.cholesky_banded(
-        _banded_gram_q(q_entries, order), lower=True, check_finite=False
-    )
-    return _Level(order, n_fine, n_coarse, p_entries, p_first, q_entries, p_cholesky, q_cholesky)
+class Bases:
+    """The operators of ``levels`` analysis steps on several knot vectors at once.
+
+    Sequences of different lengths are packed end to end; their operators are block diagonal,
+    so the whole batch is built and applied with whole-array operations, as fast per value as
+    one long sequence however many sequences there are. Values and coefficients are packed the
+    same way: sequence after sequence.
+
+    Parameters
+    ----------
+    knots : sequence of array_like
+        Fine clamped knot vectors, one per sequence (e.g. from :func:`hartley_judd`).
+    order, levels : int, optional
+
+    Attributes
+    ----------
+    lengths : ndarray of int
+        Number of values of each sequence.
+    detail_lengths : ndarray of int
+        Number of level-``levels`` (coarsest) detail coefficients of each sequence.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> a, b = np.sort(rng.random(40)), np.sort(rng.random(25))
+    >>> both = Bases([hartley_judd(a), hartley_judd(b)], levels=2)
+    >>> both.detail_lengths.tolist()
+    [9, 5]
+    >>> detail = both.analyze_detail(np.concatenate([a, b]))
+    >>> bool(np.allclose(detail[:9], analyze(a, hartley_judd(a), levels=2)[1]))
+    True
+    """
+
+    def __init__(self, knots, order=4, levels=3):
+        knots = [_check_knots(k, order) for k in knots]
+        _check_levels(levels)
+        if not knots:
+            raise ValueError("Bases needs at least one knot vector")
+        lengths = np.array([len(k) - order for k in knots], dtype=np.int64)
+        needed = min_length(order, levels)
+        if lengths.min() < needed:
+            raise ValueError(
+                f"{levels} levels of order {order} need at least {needed} values, got {lengths.min()}"
+            )
+        self.order = order
+        self.levels = levels
+        self.lengths = lengths
+        fine, n_fine = np.concatenate(knots), lengths
+        self._knots = [fine]
+        self._levels = []
+        for _ in range(levels):
+            coarse, n_coarse = _coarsen_packed(fine, n_fine, order)
+            self._levels.append(_Level(coarse, fine, n_fine, n_coarse, order))
+            self._knots.append(coarse)
+            self.detail_lengths = n_fine - n_coarse
+            fine, n_fine = coarse, n_coarse
+
+    @property
+    def length(self):
+        """Number of values this basis analyses (all sequences together)."""
+        return self._levels[0].n_fine
+
+    def _check_values(self, values):
+        values = np.asarray(values, dtype=float)
+        if values.shape != (self.length,):
+            raise ValueError(
+                f"values must have shape ({self.length},) to match the knots, got {values.shape}"
+            )
+        return values
+
+    def analyze(self, values):
+        """``[approximation_L, detail_L, ..., detail_1]``, each packed over the sequences."""
+        current = self._check_values(values)
+        details = []
+        for step in self._levels:
+            details.append(step.detail(current))
+            current = step.coarse(current)
+        return [current] + details[::-1]
+
+    def analyze_detail(self, values):
+        """Only the coarsest details, ``analyze(values)[1]``, without computing the others."""
+        current = self._check_values(values)
+        for step in self._levels[:-1]:
+            current = step.coarse(current)
+        return self._levels[-1].detail(current)
+
+    def synthesize(self, coeffs):
+        """Inverse of :meth:`analyze`."""
+        if len(coeffs) != self.levels + 1:
+            raise ValueError(
+                f"coeffs must hold {self.levels + 1} arrays (approximation and {self.levels} "
+                f"details), got {len(coeffs)}"
+            )
+        arrays = [np.asarray(c, dtype=float) for c in coeffs]
+        shapes = [self._levels[-1].n_coarse] + [step.n_detail for step in reversed(self._levels)]
+        for got, want in zip(arrays, shapes):
+            if got.shape != (want,):
+                raise ValueError(f"coefficient shapes must be {self.shapes}, got {[a.shape for a in arrays]}")
+        current = arrays[0]
+        for step, detail in zip(reversed(self._levels), arrays[1:]):
+            current = step.synthesize(current, detail)
+        return current
+
+    def synthesize_detail(self, detail):
+        """The values whose coarsest details are ``detail`` and all other coefficients zero:
+        ``synthesize([0, detail, 0, ..., 0])``, applying only ``Q`` of the last step and ``P``
+        of the others (adding the zero terms would not change a bit)."""
+        detail = np.asarray(detail, dtype=float)
+        last = self._levels[-1]
+        if detail.shape != (last.n_detail,):
+            raise ValueError(f"detail must have shape ({last.n_detail},), got {detail.shape}")
+        current = last.q_times(detail)
+        for step in reversed(self._levels[:-1]):
+            current = step.p_times(current)
+        return current
+
+    @property
+    def shapes(self):
+        """Lengths of the packed coefficient list, coarsest approximation first."""
+        return [self._levels[-1].n_coarse] + [step.n_detail for step in reversed(self._levels)]
 
 
-class Basis:
+class Basis(Bases):
     """The analysis and synthesis operators of ``levels`` steps on one fine knot vector.
 
     Build it once with :func:`basis` and pass it as ``knots`` to :func:`analyze` and
@@ -358,32 +530,8 @@ class Basis:
     """
 
     def __init__(self, knots, order=4, levels=3):
-        fine = _check_knots(knots, order)
-        _check_levels(levels)
-        n = len(fine) - order
-        needed = min_length(order, levels)
-        if n < needed:
-            raise ValueError(
-                f"{levels} levels of order {order} need at least {needed} values, got {n}"
-            )
-        self.order = order
-        self.levels = levels
-        self.knots = [fine]
-        self._levels = []
-        for _ in range(levels):
-            coarse = coarsen(self.knots[-1], order)
-            self._levels.append(_build_level(coarse, self.knots[-1], order))
-            self.knots.append(coarse)
-
-    @property
-    def length(self):
-        """Number of values this basis analyses."""
-        return self._levels[0].n_fine
-
-    @property
-    def shapes(self):
-        """Lengths of the coefficient list, coarsest approximation first."""
-        return [self._levels[-1].n_coarse] + [lv.n_detail for lv in reversed(self._levels)]
+        super().__init__([knots], order, levels)
+        self.knots = self._knots
 
     def matrices(self, level=1):
         """``(P, Q)`` of analysis step ``level`` (1 is the finest) as scipy.sparse matrices."""
@@ -391,34 +539,6 @@ class Basis:
             raise ValueError(f"level must be between 1 and {self.levels}, got {level}")
         step = self._levels[level - 1]
         return step.p_matrix(), step.q_matrix()
-
-    def analyze(self, values):
-        values = np.asarray(values, dtype=float)
-        if values.shape != (self.length,):
-            raise ValueError(
-                f"values must have shape ({self.length},) to match the knots, got {values.shape}"
-            )
-        details = []
-        current = values
-        for step in self._levels:
-            current, detail = step.analyze(current)
-            details.append(detail)
-        return [current] + details[::-1]
-
-    def synthesize(self, coeffs):
-        if len(coeffs) != self.levels + 1:
-            raise ValueError(
-                f"coeffs must hold {self.levels + 1} arrays (approximation and {self.levels} "
-                f"details), got {len(coeffs)}"
-            )
-        arrays = [np.asarray(c, dtype=float) for c in coeffs]
-        for got, want in zip(arrays, self.shapes):
-            if got.shape != (want,):
-                raise ValueError(f"coefficient shapes must be {self.shapes}, got {[a.shape for a in arrays]}")
-        current = arrays[0]
-        for step, detail in zip(reversed(self._levels), arrays[1:]):
-            current = step.synthesize(current, detail)
-        return current
 
 
 def basis(knots, order=4, levels=3):
@@ -468,7 +588,7 @@ def reconstruction_matrices(coarse, fine, order=4):
         raise ValueError("the fine knot vector needs at least one interior knot")
     if not np.array_equal(coarse, coarsen(fine, order)):
         raise ValueError("coarse must be coarsen(fine, order): every other interior knot dropped")
-    step = _build_level(coarse, fine, order)
+    step = Basis(fine, order, levels=1)._levels[0]
     return step.p_matrix(), step.q_matrix()
 
 

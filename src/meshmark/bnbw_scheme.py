@@ -10,9 +10,11 @@ Modes (all scaled to an exact distortion budget unless the paper's alpha is aske
 
 - ``additive``: every slot moves by the same amount, ``+-delta`` times a keyed chip. The budget
   is spread evenly over the slots, and the detector's matched filter is ``sum(D * chip)``.
-- ``paper``: the paper's multiplicative rule (eq. 12), ``c' = c (1 + alpha w)``; the matched
-  filter weights by the original coefficient, ``sum(D * c)``, because the literal ``sign(D)``
-  of eq. 15 is wrong for negative coefficients.
+- ``paper``: the paper's multiplicative rule (eq. 12), ``c' = c (1 + alpha w)``, with ``w`` the
+  bit's sign times a keyed chip per slot (the paper has no chips; they leave energy and
+  distortion as they were and make every slot an independent term of evidence); the matched
+  filter weights by the original coefficient, ``sum(D * c * chip)``, because the literal
+  ``sign(D)`` of eq. 15 is wrong for negative coefficients.
 
 Detection is non-blind: rays from the original's centroid through each original vertex meet the
 suspect (already registered into the original's frame); the original's sections, sort order and
@@ -20,9 +22,11 @@ knots are used on the resampled norms, and ``D`` is the difference of the level-
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -30,7 +34,7 @@ from . import bnbw
 from .errors import ParameterError
 from .resample import Surface
 from .schemes import Embedding, Extraction, Scheme, register
-from .smoothing import cancel_smoothing
+from .smoothing import cancel_along_rays, cancel_smoothing, first_step, lazy_walks
 
 MODES = ("additive", "paper")
 LAYOUTS = ("angle", "area")
@@ -44,23 +48,58 @@ MIN_FAN_COSINE = 0.05
 MAX_DEVIATION = 0.01
 OUTLIER_FACTOR = 10.0
 ROUNDING = 1e-12
+# Detection stages, switchable so that benchmarks/detector_ablation.py can measure each one.
+CANCEL_ON_VERTICES = True  # fit and remove smoothing of the original, same connectivity
+CANCEL_ALONG_RAYS = True  # the same on the resampled deviations, any connectivity
+COSINE_WEIGHT_POWER = 2  # evidence weight cos(ray, normal)^p; 2 is inverse noise variance
 
 
 def surface_centroid(vertices, faces):
     """Area-weighted centroid of the surface; the vertex mean for a point cloud."""
+    return _centroid_and_area_vectors(vertices, faces)[0]
+
+
+def _centroid_and_area_vectors(vertices, faces):
+    """The area-weighted centroid, and each face's cross product of two edges as a (3, m) array
+    (None for a point cloud), which the readability test reuses instead of gathering again."""
     vertices = np.asarray(vertices, dtype=float)
     if len(faces) == 0:
-        return vertices.mean(axis=0)
-    corners = vertices[faces]
-    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+        return vertices.mean(axis=0), None
+    a, b, c = _corners(vertices, faces)
+    cross = _cross(b - a, c - a)
+    area = 0.5 * _length(cross)
     total = area.sum()
     if not total > 0:
-        return vertices[np.unique(faces)].mean(axis=0)
-    return (corners.mean(axis=1) * area[:, None]).sum(axis=0) / total
+        return vertices[np.unique(faces)].mean(axis=0), cross
+    # Summed in face order, as the sum over the rows of an (m, 3) array did before, so that the
+    # centre stays the same to the bit; a cumulative sum along each row does it 4 x faster.
+    weighted = (a + b + c) / 3.0 * area
+    return np.cumsum(weighted, axis=1)[:, -1] / total, cross
+
+
+def _corners(vertices, faces):
+    """The three corners of every face, each a (3, m) array of x, y and z rows: gathering one
+    coordinate at a time is several times faster than ``vertices[faces]``."""
+    coordinates = np.ascontiguousarray(np.asarray(vertices, dtype=float).T)
+    return [np.take(coordinates, corner, axis=1) for corner in np.ascontiguousarray(np.asarray(faces).T)]
+
+
+def _cross(u, v):
+    """Cross products of (3, m) arrays of vectors (the arithmetic of ``np.cross``)."""
+    out = np.empty_like(u)
+    for axis, (i, j) in enumerate(((1, 2), (2, 0), (0, 1))):
+        np.subtract(u[i] * v[j], u[j] * v[i], out=out[axis])
+    return out
+
+
+def _length(vectors):
+    return np.sqrt(vectors[0] ** 2 + vectors[1] ** 2 + vectors[2] ** 2)
 
 
 def bbox_diagonal(vertices):
-    return float(np.linalg.norm(np.ptp(np.asarray(vertices, dtype=float), axis=0)))
+    # Extents along the rows of the transpose: reducing an (n, 3) array over axis 0 is 10 x slower.
+    coordinates = np.ascontiguousarray(np.asarray(vertices, dtype=float).T)
+    return float(np.linalg.norm(coordinates.max(axis=1) - coordinates.min(axis=1)))
 
 
 def section_grid(count):
@@ -73,7 +112,6 @@ def section_grid(count):
 class Section:
     index: int
     vertices: np.ndarray  # vertex indices sorted by ascending rho (the sort permutation)
-    basis: bnbw.Basis
 
 
 class Layout:
@@ -94,7 +132,7 @@ class Layout:
         self.level, self.order = level, order
         self.n = len(vertices)
         self.diagonal = bbox_diagonal(vertices)
-        self.centre = surface_centroid(vertices, faces)
+        self.centre, self._area_vectors = _centroid_and_area_vectors(vertices, faces)
         self.offsets = vertices - self.centre
         self.rho = np.linalg.norm(self.offsets, axis=1)
         if not (np.isfinite(self.diagonal) and np.all(np.isfinite(self.rho))):
@@ -103,9 +141,10 @@ class Layout:
         used = np.flatnonzero(np.bincount(faces.ravel(), minlength=self.n)) if len(faces) else np.arange(self.n)
         used = used[self.rho[used] > 0]
         self.used = used
-        x, y, z = self.offsets[used].T
+        everything = len(used) == self.n  # then used is arange(n): no need to gather
+        x, y, z = (self.offsets if everything else self.offsets[used]).T
         theta = np.arctan2(y, x)
-        phi = np.arccos(np.clip(z / self.rho[used], -1.0, 1.0))
+        phi = np.arccos(np.clip(z / (self.rho if everything else self.rho[used]), -1.0, 1.0))
         rows, columns = section_grid(sections)
         if layout == "angle":
             row = np.minimum((phi / math.pi * rows).astype(np.int64), rows - 1)
@@ -113,36 +152,60 @@ class Layout:
             row = np.minimum(((1.0 - np.cos(phi)) / 2.0 * rows).astype(np.int64), rows - 1)
         column = np.minimum(((theta + math.pi) / (2 * math.pi) * columns).astype(np.int64), columns - 1)
         label = row * columns + column
-        order_by_section = np.lexsort((self.rho[used], label))
-        sorted_labels = label[order_by_section]
-        bounds = np.searchsorted(sorted_labels, np.arange(sections + 1))
+        # Group by section, then sort each section by rho (both stable: ties keep index order).
+        # This is what np.lexsort((rho, label)) gives, twice as fast: numpy sorts 16-bit
+        # integers by radix, and small sorts stay in cache.
+        by_section = np.argsort(label.astype(np.uint16) if sections <= 1 << 16 else label, kind="stable")
+        bounds = np.searchsorted(label[by_section], np.arange(sections + 1))
         minimum = bnbw.min_length(order, level)
         self.sections: list[Section] = []
         self.skipped: list[dict] = []
+        knots = []
         for s in range(sections):
-            members = used[order_by_section[bounds[s] : bounds[s + 1]]]
+            members = used[by_section[bounds[s] : bounds[s + 1]]]
+            members = members[_stable_argsort(self.rho[members])]
             if len(members) < minimum:
                 self.skipped.append({"section": s, "vertices": int(len(members))})
                 continue
-            knots = bnbw.hartley_judd(self.rho[members], order)
-            self.sections.append(Section(s, members, bnbw.basis(knots, order, level)))
+            knots.append(bnbw.hartley_judd(self.rho[members], order))
+            self.sections.append(Section(s, members))
         if not self.sections:
             raise ParameterError(
                 f"no section has the {minimum} vertices that level {level} and order {order} need "
                 f"({len(used)} vertices in {sections} sections); use fewer sections or a lower level"
             )
-        sizes = [sec.basis.shapes[1] for sec in self.sections]
-        self.slot_bounds = np.concatenate([[0], np.cumsum(sizes)])
+        # All sections' transforms in one batch: one build instead of one per section and level.
+        self.bases = bnbw.Bases(knots, order, level)
+        self.packed = np.concatenate([sec.vertices for sec in self.sections])
+        self.slot_bounds = np.concatenate([[0], np.cumsum(self.bases.detail_lengths)])
 
     @property
     def n_slots(self):
         return int(self.slot_bounds[-1])
 
+    @functools.cached_property
+    def walks(self):
+        """The original's smoothing operators for the detector's fits, built on first use."""
+        return lazy_walks(self.vertices, self.faces)
+
+    @functools.cached_property
+    def first_step(self):
+        """One step of the original's uniform smoothing: the detector's test for a smoothed copy."""
+        return first_step(self.vertices, self.faces)
+
+    @cached_property
+    def face_normals(self):
+        """Unit normals of the faces, (3, m) (zero for degenerate faces)."""
+        return _unit_normals(self._area_vectors)
+
+    @cached_property
+    def vertex_normals(self):
+        """Unit average of the unit normals of each vertex's faces, (3, n)."""
+        return _vertex_normals(self.face_normals, np.ascontiguousarray(self.faces.T), self.n)
+
     def details(self, rho_change):
         """Level-L detail coefficients of a per-vertex norm change, pooled over sections."""
-        return np.concatenate(
-            [sec.basis.analyze(rho_change[sec.vertices])[1] for sec in self.sections]
-        )
+        return self.bases.analyze_detail(rho_change[self.packed])
 
     def original_details(self):
         return self.details(self.rho)
@@ -150,10 +213,7 @@ class Layout:
     def norm_change(self, slot_values):
         """Per-vertex norm change whose level-L details are ``slot_values`` (all else zero)."""
         change = np.zeros(self.n)
-        for sec, start, stop in zip(self.sections, self.slot_bounds[:-1], self.slot_bounds[1:]):
-            coeffs = [np.zeros(size) for size in sec.basis.shapes]
-            coeffs[1] = slot_values[start:stop]
-            change[sec.vertices] = sec.basis.synthesize(coeffs)
+        change[self.packed] = self.bases.synthesize_detail(slot_values)
         return change
 
     def section_of_slots(self):
@@ -161,8 +221,10 @@ class Layout:
 
     def displaced(self, rho_change):
         """Vertices moved along their own rays by ``rho_change`` (theta and phi unchanged)."""
-        out = self.vertices.copy()
         moved = rho_change != 0
+        if moved.all():  # the usual case: the same arithmetic without gathering (n, 3) rows
+            return self.vertices + self.offsets * (rho_change / self.rho)[:, None]
+        out = self.vertices.copy()
         scale = rho_change[moved] / self.rho[moved]
         out[moved] += self.offsets[moved] * scale[:, None]
         return out
@@ -178,8 +240,19 @@ class Resampled:
     gone: np.ndarray  # readable vertices whose ray meets no suspect surface
     details: np.ndarray  # level-L details of the believable deviations, pooled over sections
     timing: dict
-    # Share of the suspect's change a smoothing of the original explains, when it was taken out.
-    smoothing_explained: float | None = None
+    # Share of the suspect's change that fitted smoothings of the original explained and that
+    # was taken out, by stage ("vertices", "rays"); empty when nothing was.
+    cancelled: dict = field(default_factory=dict)
+
+
+def _stable_argsort(values):
+    """``np.argsort(values, kind="stable")``, three times faster when no two values are equal:
+    then numpy's vectorised quicksort gives the same, unique order."""
+    order = np.argsort(values)
+    ordered = values[order]
+    if np.any(ordered[1:] == ordered[:-1]):
+        return np.argsort(values, kind="stable")
+    return order
 
 
 def _check_int(name, value, low, high):
@@ -213,48 +286,61 @@ def readable_vertices(layout):
     if len(faces) == 0:
         return readable
     used = layout.used
-    rays = np.zeros_like(layout.vertices)
-    rays[used] = layout.offsets[used] / layout.rho[used, None]
-    face_normals = _face_normals(layout.vertices, faces)
-    normals = _vertex_normals(face_normals, faces, layout.n)
-    along = np.einsum("ij,ij->i", normals, rays)
+    # Geometry one coordinate per row, (3, n) and (3, m): whole-array passes stay contiguous.
+    rays = np.zeros((3, layout.n))
+    rays[:, used] = (layout.offsets[used] / layout.rho[used, None]).T
+    corners = np.ascontiguousarray(faces.T)
+    face_normals, normals = layout.face_normals, layout.vertex_normals
+    along = _dot(normals, rays)
     facing = np.sign(along)
-    folded = np.zeros(layout.n)
-    for corner in range(3):
-        v = faces[:, corner]
-        face_cos = np.einsum("ij,ij->i", face_normals, rays[v]) * facing[v]
-        folded += np.bincount(v, weights=face_cos < MIN_FAN_COSINE, minlength=layout.n)
-    readable[used] = (np.abs(along[used]) >= MIN_COSINE) & (folded[used] == 0)
+    folded = np.zeros(layout.n, dtype=bool)
+    for v in corners:
+        face_cos = _dot(face_normals, np.take(rays, v, axis=1)) * facing[v]
+        folded[v[face_cos < MIN_FAN_COSINE]] = True
+    readable[used] = (np.abs(along[used]) >= MIN_COSINE) & ~folded[used]
     readable[_boundary_vertices(faces, layout.n)] = False
     return readable
 
 
+def _dot(u, v):
+    """Dot products of (3, m) arrays of vectors."""
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
 def _face_normals(vertices, faces):
-    corners = vertices[faces]
-    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    length = np.linalg.norm(normals, axis=1)
+    """Unit face normals as a (3, m) array (zero for degenerate faces)."""
+    a, b, c = _corners(vertices, faces)
+    return _unit_normals(_cross(b - a, c - a))
+
+
+def _unit_normals(cross):
+    length = _length(cross)
     length[length == 0] = 1.0
-    return normals / length[:, None]
+    return cross / length
 
 
-def _vertex_normals(face_normals, faces, n):
-    """Area-independent average of the unit normals of each vertex's faces."""
-    normals = np.zeros((n, 3))
+def _vertex_normals(face_normals, corners, n):
+    """Area-independent average of the unit normals of each vertex's faces, (3, n); ``corners``
+    is the (3, m) array of the faces' vertex indices."""
+    normals = np.zeros((3, n))
     for axis in range(3):
-        for corner in range(3):
-            normals[:, axis] += np.bincount(faces[:, corner], weights=face_normals[:, axis], minlength=n)
-    length = np.linalg.norm(normals, axis=1)
+        for corner in corners:
+            normals[axis] += np.bincount(corner, weights=face_normals[axis], minlength=n)
+    length = _length(normals)
     length[length == 0] = 1.0
-    return normals / length[:, None]
+    return normals / length
 
 
 def _boundary_vertices(faces, n):
     """Vertices on an edge used by only one triangle."""
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    keys = edges[:, 0] * n + edges[:, 1]
-    unique, counts = np.unique(keys, return_counts=True)
-    lone = unique[counts == 1]
-    return np.unique(np.concatenate([lone // n, lone % n]))
+    a, b = faces, np.roll(faces, -1, axis=1)  # the edges (0, 1), (1, 2), (2, 0) of each face
+    keys = (np.minimum(a, b) * n + np.maximum(a, b)).ravel()
+    keys.sort()
+    lone = np.ones(len(keys), dtype=bool)  # a key equal to neither neighbour occurs once
+    lone[1:] &= keys[1:] != keys[:-1]
+    lone[:-1] &= keys[:-1] != keys[1:]
+    keys = keys[lone]
+    return np.unique(np.concatenate([keys // n, keys % n]))
 
 
 @register
@@ -325,7 +411,9 @@ class BNBWScheme(Scheme):
         signs = np.asarray(bits, dtype=float)[bit_of_slot] * 2.0 - 1.0
         if params["mode"] == "additive":
             return signs * chips
-        return signs * layout.original_details()
+        # The paper's w_j = +-1 per bit, times a keyed chip per slot: eq. 12's energy and
+        # distortion are unchanged, and every slot becomes an independent term of evidence.
+        return signs * chips * layout.original_details()
 
     def embed(self, vertices, faces, key, bits, **params):
         params = self._resolve(params)
@@ -372,8 +460,8 @@ class BNBWScheme(Scheme):
         sample = self.resample(suspect_vertices, suspect_faces, layout, params)
         extraction = self.decode(layout, sample, key, n_bits, params, expected_bits)
         extraction.timing = {"prepare": prepared, **sample.timing, **extraction.timing}
-        if sample.smoothing_explained is not None:
-            extraction.findings["smoothing_explained"] = sample.smoothing_explained
+        if sample.cancelled:
+            extraction.findings["smoothing_cancelled"] = sample.cancelled
         return extraction
 
     def resample(self, suspect_vertices, suspect_faces, layout, params, readable=None):
@@ -381,12 +469,16 @@ class BNBWScheme(Scheme):
         vertex's ray, and which vertices give evidence. Decode it with as many keys as wanted."""
         started = time.perf_counter()
         readable = readable_vertices(layout) if readable is None else readable
+        readable_done = time.perf_counter()  # counted as resampling, not smoothing
         same_connectivity = len(suspect_vertices) == layout.n and np.array_equal(np.asarray(suspect_faces), layout.faces)
-        smoothing = None
-        if same_connectivity:
-            # A smoothed copy moves the original far more than the mark; take that out first.
-            smoothing = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces)
-            suspect_vertices = smoothing.vertices
+        # Smoothing moves the original far more than the mark: what a fit of the original's own
+        # smoothings explains is taken out, exactly on the vertices when the suspect keeps the
+        # connectivity, else along the rays after resampling (shares of the change, by stage).
+        cancelled = {}
+        if same_connectivity and CANCEL_ON_VERTICES:
+            fit = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces, walks=lambda: layout.walks, step=layout.first_step)
+            if fit.applied:
+                suspect_vertices, cancelled["vertices"] = fit.vertices, fit.explained
         smoothed = time.perf_counter()
         surface = Surface(suspect_vertices, suspect_faces, origin=layout.centre)
         # Only readable vertices can give evidence, so only their rays are cast.
@@ -413,18 +505,30 @@ class BNBWScheme(Scheme):
         peak = params.get("peak", 0.0) * layout.diagonal
         limit = min(MAX_DEVIATION * layout.diagonal, max(OUTLIER_FACTOR * median, 2.0 * peak, 1e-9 * layout.diagonal))
         valid = finite & (np.abs(deviation) <= limit)
+        rays = np.zeros_like(layout.vertices)
+        rays[layout.used] = layout.offsets[layout.used] / layout.rho[layout.used, None]
+        normals = layout.vertex_normals.T  # the same values, built once for readable_vertices
+        fit = (cancel_along_rays(deviation, valid, layout.vertices, layout.faces, rays, normals, walks=lambda: layout.walks, step=layout.first_step)
+               if CANCEL_ALONG_RAYS else None)
+        if fit is not None and fit.applied:
+            deviation, cancelled["rays"] = fit.deviation, fit.explained
         # Deviations at the level of float rounding are no evidence: an exact copy of the
         # original must give exactly zero scores, not bits decided by rounding noise.
         evidence = valid & (np.abs(deviation) > ROUNDING * layout.diagonal)
-        change = np.where(evidence, deviation, 0.0)
+        # Noise displaces the surface along its normal, which moves the hit along a ray by
+        # 1/cos(ray, normal) as much, while the mark moves it by the same amount everywhere:
+        # weighting each vertex by cos^2, the inverse of its noise variance, is the matched filter.
+        weight = np.abs(np.einsum("ij,ij->i", rays, normals)) ** COSINE_WEIGHT_POWER
+        change = np.where(evidence, deviation * weight / np.mean(weight[evidence]) if evidence.any() else 0.0, 0.0)
         return Resampled(
             deviation=deviation,
             readable=readable,
             valid=valid,
             gone=readable & ~np.isfinite(deviation),
             details=layout.details(change),
-            timing={"smoothing": smoothed - started, "resample": time.perf_counter() - smoothed},
-            smoothing_explained=smoothing.explained if smoothing is not None and smoothing.applied else None,
+            timing={"smoothing": smoothed - readable_done,
+                    "resample": readable_done - started + time.perf_counter() - smoothed},
+            cancelled=cancelled,
         )
 
     def decode(self, layout, sample, key, n_bits, params, expected_bits=None):
@@ -432,17 +536,13 @@ class BNBWScheme(Scheme):
         started = time.perf_counter()
         found = sample.details
         bit_of_slot, chips = slot_assignment(key, layout.n_slots, n_bits)
-        weights = chips if params["mode"] == "additive" else layout.original_details()
+        weights = chips if params["mode"] == "additive" else chips * layout.original_details()
         scores = np.bincount(bit_of_slot, weights=found * weights, minlength=n_bits)
         terms = None
         if expected_bits is not None:
             signs = np.asarray(expected_bits, dtype=float) * 2.0 - 1.0
-            if params["mode"] == "additive":
-                # Chips are independent fair signs per slot: every slot is a term.
-                terms = found * chips * signs[bit_of_slot]
-            else:
-                # The paper's rule has no chips; only the bits' signs are independent.
-                terms = scores * signs
+            # Chips are independent fair signs per slot: every slot is a term.
+            terms = found * weights * signs[bit_of_slot]
         decoded = time.perf_counter()
 
         # Tamper evidence: how far the suspect lies from the surface we expect, given the bits.
@@ -454,7 +554,12 @@ class BNBWScheme(Scheme):
         vertex_deviation[finite] = np.abs(deviation[finite] - expected[finite]) / layout.diagonal
         vertex_deviation[sample.gone] = np.inf
         watermark_rms = float(np.sqrt(np.mean(expected**2))) / layout.diagonal
-        tolerance = max(4.0 * watermark_rms, 1e-6)
+        # Benign processing (noise, quantisation) moves the whole surface alike, an edit moves a
+        # part of it: a vertex is tampered when it lies beyond both the watermark's reach and a
+        # robust 4 sigma (1.4826 x the median absolute deviation) of what most vertices show.
+        residual = (deviation[finite] - expected[finite]) / layout.diagonal
+        spread = 1.4826 * float(np.median(np.abs(residual - np.median(residual)))) if residual.size else 0.0
+        tolerance = max(4.0 * watermark_rms, 4.0 * spread, 1e-6)
         sections = self._section_evidence(layout, found, weights, bit_of_slot, bits, vertex_deviation, tolerance)
         timing = {"decode": decoded - started, "tamper": time.perf_counter() - decoded}
         return Extraction(scores, sample.readable & sample.valid, vertex_deviation, tolerance, sections, terms, timing)

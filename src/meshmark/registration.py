@@ -126,7 +126,14 @@ class Similarity:
             ``scale * points @ rotation.T + translation``, same shape as `points`.
         """
         points = np.asarray(points, dtype=float)
-        return self.scale * points @ self.rotation.T + self.translation
+        # Row by row of the rotation, not a matrix product: threaded BLAS is no faster on an
+        # (n, 3) x (3, 3) product, and 10 x slower on a busy machine (0.25 s for 10^6 points).
+        flat = points.reshape(-1, 3)
+        scaled = self.scale * np.ascontiguousarray(flat.T)
+        out = np.empty_like(flat)
+        for axis, (r, t) in enumerate(zip(self.rotation, self.translation)):
+            out[:, axis] = r[0] * scaled[0] + r[1] * scaled[1] + r[2] * scaled[2] + t
+        return out.reshape(points.shape)
 
     @property
     def angle_degrees(self):
@@ -313,6 +320,13 @@ def _query(tree, points, **options):
     return tree.query(points, workers=-1 if len(points) > 5_000 else 1, **options)
 
 
+def _diagonal(points):
+    """Length of the bounding-box diagonal of (n, 3) points."""
+    # Extents along the rows of the transpose: reducing an (n, 3) array over axis 0 is 10 x slower.
+    coordinates = np.ascontiguousarray(points.T)
+    return float(np.linalg.norm(coordinates.max(axis=1) - coordinates.min(axis=1)))
+
+
 def _subsample(count, limit, rng):
     """Indices of at most `limit` of `count` items, without repetition."""
     if count <= limit:
@@ -448,7 +462,7 @@ def _by_correspondence(suspect, original):
     search; ICP could slide along a symmetry of the shape (a smoothed, shrunken sphere turned
     by 0.7 degrees). Pairs far beyond the median (an edited region) are left out of a second fit.
     """
-    diagonal = float(np.linalg.norm(np.ptp(original, axis=0)))
+    diagonal = _diagonal(original)
     if np.array_equal(suspect, original):
         return Registration(Similarity.identity(), 0.0, 1.0, 0, 1)
     transform = _umeyama(suspect, original)
@@ -466,9 +480,14 @@ def _umeyama(source, target):
     # Means are taken relative to a member point: far from the origin, rounding in a
     # plain mean would go straight into the translation.
     source_ref, target_ref = source[0], target[0]
-    source_mean, target_mean = (source - source_ref).mean(axis=0), (target - target_ref).mean(axis=0)
-    x, y = source - source_ref - source_mean, target - target_ref - target_mean
-    u, singular, vt = np.linalg.svd(y.T @ x)
+    # Coordinates as rows, (3, n): sums along contiguous rows are several times faster than
+    # over the rows of an (n, 3) array (and pairwise, so more accurate).
+    x = np.ascontiguousarray((source - source_ref).T)
+    y = np.ascontiguousarray((target - target_ref).T)
+    source_mean, target_mean = x.mean(axis=1), y.mean(axis=1)
+    x -= source_mean[:, None]
+    y -= target_mean[:, None]
+    u, singular, vt = np.linalg.svd(y @ x.T)
     signs = np.array([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])  # no reflection
     rotation = (u * signs) @ vt
     scale = float(singular @ signs / np.sum(x * x))
@@ -517,7 +536,7 @@ class _Target:
 
     def __init__(self, vertices, faces, rng):
         self.vertices = vertices
-        self.diagonal = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+        self.diagonal = _diagonal(vertices)
         if self.diagonal == 0:
             raise ParameterError("original_vertices are all at one point")
         self.floor = _FLOOR * self.diagonal

@@ -11,6 +11,7 @@ an edge: they are intersected exactly, in double precision, with the triangles n
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from embreex import rtcore_scene
@@ -20,8 +21,9 @@ from .errors import ParameterError
 
 # Rays are cast from this far (as a fraction of the bbox diagonal) on either side of the vertex.
 _OFFSET = 1e-6
-# Exact local intersections are computed this many rays (or triangles) at a time, to bound memory.
-_CHUNK = 200_000
+# Exact intersections are computed this many triangles (or rays) at a time: enough to amortise
+# numpy's per-call cost, few enough that the temporaries stay in cache and memory stays bounded.
+_CHUNK = 65_536
 _RAY_CHUNK = 20_000
 
 
@@ -72,6 +74,42 @@ class Surface:
     def _corners(self, triangle):
         return self.vertices[self.faces[triangle]]
 
+    @cached_property
+    def _coordinates(self):
+        # One row per axis, (3, n), and one row per corner, (3, m): gathers and arithmetic on
+        # contiguous rows are several times faster than on (n, 3) arrays.
+        return np.ascontiguousarray(self.vertices.T)
+
+    @cached_property
+    def _face_rows(self):
+        return np.ascontiguousarray(self.faces.T)
+
+    def _terms(self, centre, triangle):
+        """The ray-independent terms of the Moller-Trumbore test of ``triangle`` (an index array
+        or a slice) for rays from ``centre``, as (3, k) arrays ``w, r, q`` and a (k,) array
+        ``e2.q``. The determinant and the barycentric coordinates of a ray ``d`` are then the
+        dot products of ``d`` with ``w``, ``r`` and ``q`` (scalar triple products rearranged),
+        so each ray costs three dot products instead of two cross products."""
+        a, b, c = (np.take(self._coordinates, self._face_rows[k, triangle], axis=1) for k in range(3))
+        e1, e2, s = b - a, c - a, centre[:, None] - a
+        q = _cross(s, e1)
+        return _cross(e2, e1), _cross(e2, s), q, _dot(e2, q)
+
+    @staticmethod
+    def _hits(terms, directions, tol=1e-9):
+        """Ray parameter where each line from the centre along ``directions`` (3, k) meets its
+        triangle, NaN where it passes outside (with a tolerance that keeps hits exactly on an
+        edge or a vertex)."""
+        w, r, q, numerator = terms
+        determinant = _dot(directions, w)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = 1.0 / determinant
+            u = f * _dot(directions, r)
+            v = f * _dot(directions, q)
+            t = f * numerator
+            inside = (determinant != 0) & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & (t > 0)
+        return np.where(inside, t, np.nan)
+
     def _cast(self, origins, directions):
         """First hit of each ray (origins shifted already): triangle index, or -1."""
         if self._scene is None:
@@ -118,7 +156,7 @@ class Surface:
         Returns the ray parameter of the hit nearest the target and its triangle (NaN, -1: none)."""
         targets = centre + directions * rho[:, None]
         ray, triangle = self._local_pairs(targets, neighbours)
-        t = self._intersect(centre, directions[ray], triangle)
+        t = self._hits(self._terms(centre, triangle), directions[ray].T)
         inside = np.isfinite(t)
         ray, triangle, t = ray[inside], triangle[inside], t[inside]
         gap = np.abs(t - rho[ray])
@@ -129,26 +167,6 @@ class Surface:
         distance[ray[first]] = t[first]
         found[ray[first]] = triangle[first]
         return distance, found
-
-    def _intersect(self, centre, directions, triangle, tol=1e-9):
-        """Double-precision line-triangle intersection (Moller-Trumbore) for paired rays and
-        triangles: the ray parameter where the line through ``centre`` meets the triangle, NaN
-        where it passes outside (with a tolerance that keeps hits exactly on an edge or a
-        vertex)."""
-        corners = self._corners(triangle)
-        edge1 = corners[:, 1] - corners[:, 0]
-        edge2 = corners[:, 2] - corners[:, 0]
-        h = np.cross(directions, edge2)
-        a = np.einsum("ij,ij->i", edge1, h)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            f = 1.0 / a
-            offset = centre - corners[:, 0]
-            u = f * np.einsum("ij,ij->i", offset, h)
-            q = np.cross(offset, edge1)
-            v = f * np.einsum("ij,ij->i", directions, q)
-            t = f * np.einsum("ij,ij->i", edge2, q)
-            inside = (np.abs(a) > 0) & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & (t > 0)
-        return np.where(inside, t, np.nan)
 
     def fan_hits(self, centre, targets, vertex_of_target):
         """Where the ray through each target meets the fan of a given suspect vertex.
@@ -162,19 +180,19 @@ class Surface:
         centre = np.asarray(centre, dtype=float) - self.origin
         offset = np.asarray(targets, dtype=float) - self.origin - centre
         rho = np.linalg.norm(offset, axis=1)
-        directions = offset / np.where(rho > 0, rho, 1.0)[:, None]
-        target_of_vertex = np.full(len(self.vertices), -1, dtype=np.int64)
-        target_of_vertex[vertex_of_target] = np.arange(len(targets))
-        distance = np.full(len(targets), np.nan)
-        for chunk in np.array_split(np.arange(len(self.faces)), max(1, len(self.faces) // _CHUNK)):
-            for corner in range(3):
-                target = target_of_vertex[self.faces[chunk, corner]]
-                keep = target >= 0
-                t = self._intersect(centre, directions[target[keep]], chunk[keep])
+        # The ray of each suspect vertex, (3, n); zero (never a hit) for vertices without one.
+        directions = np.zeros((3, len(self.vertices)))
+        directions[:, vertex_of_target] = (offset / np.where(rho > 0, rho, 1.0)[:, None]).T
+        distance = np.full(len(self.vertices), np.nan)
+        for start in range(0, len(self.faces), _CHUNK):
+            chunk = slice(start, start + _CHUNK)
+            terms = self._terms(centre, chunk)
+            for vertex in self._face_rows[:, chunk]:
+                t = self._hits(terms, np.take(directions, vertex, axis=1))
                 hit = np.isfinite(t)
                 # A fold-free fan is pierced once; hits on shared edges agree to rounding.
-                distance[target[keep][hit]] = t[hit]
-        return distance
+                distance[vertex[hit]] = t[hit]
+        return distance[vertex_of_target]
 
     def cast_through(self, centre, targets, diagonal, accept=None):
         """Hits of the rays from ``centre`` through ``targets`` that lie nearest to each target.
@@ -238,3 +256,13 @@ class Surface:
             distance[index] = along[better]
             triangle[index] = found[better]
         return RayHits(distance=distance, triangle=triangle)
+
+
+def _cross(u, v):
+    """Cross products of (3, k) arrays of vectors."""
+    return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+
+
+def _dot(u, v):
+    """Dot products of (3, k) arrays of vectors."""
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]

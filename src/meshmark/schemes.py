@@ -65,8 +65,8 @@ class Extraction:
         Seconds spent per stage.
     findings : dict
         What the scheme learned about the suspect on the way, for the report (for ``bnbw``:
-        ``smoothing_explained``, the share of the suspect's change that a smoothing of the
-        original explains, when it was taken out before decoding).
+        ``smoothing_cancelled``, the share of the suspect's change that fitted smoothings of the
+        original explained, by stage, when it was taken out before decoding).
     """
 
     scores: np.ndarray

@@ -24,9 +24,9 @@ import scipy.sparse
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
 # about 1,000 Laplacian iterations at lambda 0.03; denser low powers follow light smoothing.
 POWERS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
-# A suspect is treated as smoothed only if one step of either walk explains this share of its
-# deviation from the original (noise, quantisation and the watermark itself explain ~0).
-GATE_SHARE = 0.01
+# A suspect is treated as smoothed only if one step of the uniform walk explains this share of
+# its deviation from the original (noise, quantisation and the watermark itself explain ~0).
+GATE_SHARE = 0.005
 # ... and the whole fit this share: otherwise the suspect is left as it is.
 MIN_EXPLAINED = 0.1
 # The least-squares fit needs no more rows than this many vertices (a deterministic stride).
@@ -99,7 +99,13 @@ class Cancellation:
     explained: float
 
 
-def cancel_smoothing(suspect, original, faces):
+def lazy_walks(vertices, faces):
+    """The two smoothing families the fits use: ``(I + P) / 2`` for the uniform and the
+    cotangent averaging operator ``P`` (build once per original, reuse for every suspect)."""
+    return [_lazy(umbrella(len(vertices), faces)), _lazy(cotangent(vertices, faces))]
+
+
+def cancel_smoothing(suspect, original, faces, walks=None, step=None):
     """Take the smoothing of the original out of a suspect that shares its connectivity.
 
     Parameters
@@ -109,6 +115,11 @@ def cancel_smoothing(suspect, original, faces):
         the same vertex.
     faces : (m, 3) int array
         The connectivity both share.
+    walks : list of sparse matrices, or a callable returning it, optional
+        :func:`lazy_walks` of the original; a callable is called only if the suspect looks
+        smoothed (building them costs about a second per million vertices).
+    step : (n, 3) float array, optional
+        :func:`first_step` of the original, when already computed.
 
     Returns
     -------
@@ -137,10 +148,10 @@ def cancel_smoothing(suspect, original, faces):
     unchanged = Cancellation(suspect, False, 0.0)
     if not total > 0 or len(faces) == 0:
         return unchanged
-    walks = [_lazy(umbrella(len(original), faces)), _lazy(cotangent(original, faces))]
-    first_steps = [walk @ original - original for walk in walks]
-    if _explained(deviation, first_steps) < GATE_SHARE:
+    step = first_step(original, faces) if step is None else step
+    if _explained(deviation, [step]) < GATE_SHARE:
         return unchanged
+    walks = _walks(walks, original, faces)
     # Differences from the original are small, so float32 keeps them to ~1e-7 of their size
     # (far below the watermark) at half the memory of a million-vertex fit.
     templates = []
@@ -165,6 +176,31 @@ def cancel_smoothing(suspect, original, faces):
     return Cancellation(original + residual, True, explained)
 
 
+def first_step(vertices, faces):
+    """One step of the lazy uniform walk, ``((I + P) / 2 - I) vertices``, from the vertex-face
+    incidence (an edge inside the mesh is met through both its faces, one on the boundary once:
+    close enough to ask of a suspect whether it looks smoothed, and several times cheaper than
+    :func:`lazy_walks`). Build once per original and pass it to the cancel functions."""
+    vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    n, m = len(vertices), len(faces)
+    counts = np.bincount(faces.ravel(), minlength=n)
+    incidence = scipy.sparse.csr_matrix(
+        (np.ones(3 * m), np.argsort(faces.ravel(), kind="stable") // 3, np.concatenate([[0], np.cumsum(counts)])),
+        shape=(n, m))
+    corner_sums = vertices[faces[:, 0]] + vertices[faces[:, 1]] + vertices[faces[:, 2]]
+    # Over a vertex's faces, the two other corners: the face sums minus the vertex itself.
+    neighbours = incidence @ corner_sums - counts[:, None] * vertices
+    mean = np.where(counts[:, None] > 0, neighbours / np.maximum(2 * counts, 1)[:, None], vertices)
+    return 0.5 * (mean - vertices)
+
+
+def _walks(walks, original, faces):
+    if walks is None:
+        return lazy_walks(original, faces)
+    return walks() if callable(walks) else walks
+
+
 def _lazy(walk):
     """(I + walk) / 2: the same smoothing family with a spectrum in [0, 1], so powers decay
     instead of oscillating."""
@@ -182,3 +218,80 @@ def _explained(deviation, templates):
     coefficients, *_ = np.linalg.lstsq(design, deviation.ravel(), rcond=None)
     residual = deviation.ravel() - design @ coefficients
     return 1.0 - float(residual @ residual) / float(deviation.ravel() @ deviation.ravel())
+
+
+@dataclass
+class RayCancellation:
+    """What :func:`cancel_along_rays` did: ``deviation`` with the fitted smoothing taken out
+    (unchanged when ``applied`` is False) and the share of its squared size the fit explains."""
+
+    deviation: np.ndarray
+    applied: bool
+    explained: float
+
+
+def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None):
+    """Take the smoothing of the original out of deviations measured along rays.
+
+    Works for any suspect, whatever its connectivity: the fit is made on what detection
+    measures, the suspect's distance along each original vertex's ray minus the original's.
+    A displacement ``d`` of the surface at a vertex moves that distance by about
+    ``(d . normal) / (ray . normal)``, so each smoothing of the original becomes one such
+    field, and the fit combines them with a scale and a translation.
+
+    Parameters
+    ----------
+    deviation : (n,) float array
+        Suspect minus original along each vertex's ray; only ``known`` entries are used.
+    known : (n,) bool array
+        Vertices whose deviation is measured and believed.
+    original : (n, 3) float array
+        The original's vertices; ``faces`` its connectivity.
+    rays, normals : (n, 3) float arrays
+        Unit ray direction and unit surface normal at each vertex (``|ray . normal|`` well
+        above zero where ``known``).
+    walks : list of sparse matrices, or a callable returning it, optional
+        :func:`lazy_walks` of the original; a callable is called only if the suspect looks
+        smoothed (building them costs about a second per million vertices).
+    step : (n, 3) float array, optional
+        :func:`first_step` of the original, when already computed.
+
+    Returns
+    -------
+    RayCancellation
+    """
+    deviation = np.asarray(deviation, dtype=float)
+    known = np.asarray(known, dtype=bool) & np.isfinite(deviation)
+    unchanged = RayCancellation(deviation, False, 0.0)
+    measured = deviation[known]
+    total = float(measured @ measured)
+    if not total > 0 or len(faces) == 0 or known.sum() < 64:
+        return unchanged
+    rays, normals = rays[known], normals[known]
+    cosine = np.einsum("ij,ij->i", rays, normals)
+    along = normals / cosine[:, None]  # d . along = the change of the distance along the ray
+
+    def field(displacement):
+        return np.einsum("ij,ij->i", displacement[known], along)
+
+    step = first_step(original, faces) if step is None else step
+    if _explained(measured, [field(step)]) < GATE_SHARE:
+        return unchanged
+    walks = _walks(walks, original, faces)
+    columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
+    columns += [along[:, axis] for axis in range(3)]  # translation
+    for walk in walks:
+        power, smoothed = 0, original
+        for target in POWERS:
+            while power < target:
+                smoothed, power = walk @ smoothed, power + 1
+            columns.append(field(smoothed - original))
+    design = np.stack(columns, axis=1)
+    coefficients, *_ = np.linalg.lstsq(design, measured, rcond=None)
+    residual = measured - design @ coefficients
+    explained = 1.0 - float(residual @ residual) / total
+    if explained < MIN_EXPLAINED:
+        return RayCancellation(deviation, False, explained)
+    out = deviation.copy()
+    out[known] = residual
+    return RayCancellation(out, True, explained)

@@ -326,3 +326,18 @@ def test_scheme_is_the_option_and_schemes_its_alias():
     grid = bench.build_grid("compare")
     assert grid.schemes == ("bnbw", "cho2007") and grid.settings == (("additive", "mrms=0.0001"),)
     assert grid.attacks == bench.build_grid("benchmark").attacks
+
+
+def test_the_robustness_targets_are_met_on_two_meshes(tmp_path):
+    """The issue's targets, on a 64-bit and a 16-bit mesh, at MRMS 1e-4, one trial: every target
+    met, no control detected."""
+    mesh_dir = shared_mesh_path("venus_head.ply").parent
+    shared_mesh_path("dragon_10k.obj")
+    invoke("--grid", "targets", "--meshes", "venus_head,dragon_10k", "--trials", "1", "--mesh-dir", mesh_dir,
+           "--out", tmp_path, "--no-plots", "--no-renders")
+    rows = bench.read_rows(tmp_path / "results.csv")
+    assert not any(r["error"] for r in rows)
+    verdict = bench.evaluate_targets(rows)
+    missed = [(line["target"].description, line["mesh"], line["value"]) for line in verdict["targets"] if not line["met"]]
+    assert len(verdict["targets"]) == 2 * len(bench.TARGETS) and not missed, missed
+    assert verdict["controls"]["trials"] == 2 * len(bench.CONTROLS) and verdict["controls"]["detected"] == 0

@@ -122,3 +122,16 @@ def test_section_grid_is_about_twice_as_wide_in_theta():
     assert section_grid(8) == (2, 4)
     assert section_grid(7) == (1, 7)
     assert section_grid(1) == (1, 1)
+
+
+@pytest.mark.parametrize("mode", ["additive", "paper"])
+def test_a_16_bit_payload_reaches_one_in_a_million_in_either_mode(blob, mode):
+    # 16 hard bits can never do it (2^-16 = 1.5e-5): the slot-level evidence must, which needs
+    # independent keyed chips per slot in the paper's mode too.
+    import meshmark
+
+    marked = meshmark.embed(blob, KEY, bits=16, mode=mode, strength=1e-4)
+    report = meshmark.detect((marked.vertices, blob[1]), blob, KEY, record=marked.record)
+    assert report.ber == 0.0 and report.detected and report.p_false_positive < 1e-6
+    wrong = meshmark.detect((marked.vertices, blob[1]), blob, Key.from_passphrase("not the key"), record=marked.record)
+    assert not wrong.detected

@@ -38,7 +38,7 @@ def test_a_smoothed_watermarked_copy_decodes(bumpy, marked, spec):
     vertices, faces = attacks.apply(spec, marked.vertices, bumpy[1])
     report = meshmark.detect((vertices, faces), bumpy, KEY, record=marked.record)
     assert report.detected and report.ber <= 0.05
-    assert report.evidence["smoothing_explained"] > 0.5
+    assert report.evidence["smoothing_cancelled"]["vertices"] > 0.5
 
 
 @pytest.mark.parametrize("spec", ["none", "noise:amplitude=0.005", "quantize:bits=8"])
@@ -63,3 +63,22 @@ def test_a_smoothed_copy_with_the_wrong_key_is_not_detected(bumpy, marked):
     vertices, faces = attacks.apply("smooth:iterations=50,lam=0.03", marked.vertices, bumpy[1])
     report = meshmark.detect((vertices, faces), bumpy, "another key", record=marked.record)
     assert not report.detected
+
+
+def test_a_copy_smoothed_with_its_seams_open_still_decodes(bumpy):
+    # Game assets duplicate vertices along UV seams; a smoothing of the file's mesh pulls the two
+    # sides of a seam apart, which the welded mesh the mark lives on cannot express.
+    vertices, faces = bumpy
+    quadrant = np.all((vertices[faces][:, :, 0] > 0) & (vertices[faces][:, :, 1] > 0), axis=1)
+    copies = np.unique(faces[quadrant])
+    remap = np.arange(len(vertices))
+    remap[copies] = len(vertices) + np.arange(len(copies))
+    seamed_faces = faces.copy()
+    seamed_faces[quadrant] = remap[faces[quadrant]]
+    seamed = (np.concatenate([vertices, vertices[copies]]), seamed_faces)
+    marked = meshmark.embed(seamed, KEY, bits=16)
+    assert marked.info["welded_vertices"] == len(vertices)
+    smoothed = attacks.apply("taubin:iterations=10", marked.vertices, seamed_faces)
+    report = meshmark.detect(smoothed, seamed, KEY, record=marked.record)
+    assert report.detected and report.ber <= 0.05
+    assert report.evidence["smoothing_cancelled"]["file vertices"] > 0.5
