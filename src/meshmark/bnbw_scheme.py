@@ -32,7 +32,7 @@ import numpy as np
 
 from . import bnbw
 from .errors import ParameterError
-from .resample import Surface
+from .resample import Surface, _cross, _dot
 from .schemes import Embedding, Extraction, Scheme, register
 from .smoothing import cancel_along_rays, cancel_smoothing, first_step, lazy_walks
 
@@ -84,14 +84,6 @@ def _corners(vertices, faces):
     return [np.take(coordinates, corner, axis=1) for corner in np.ascontiguousarray(np.asarray(faces).T)]
 
 
-def _cross(u, v):
-    """Cross products of (3, m) arrays of vectors (the arithmetic of ``np.cross``)."""
-    out = np.empty_like(u)
-    for axis, (i, j) in enumerate(((1, 2), (2, 0), (0, 1))):
-        np.subtract(u[i] * v[j], u[j] * v[i], out=out[axis])
-    return out
-
-
 def _length(vectors):
     return np.sqrt(vectors[0] ** 2 + vectors[1] ** 2 + vectors[2] ** 2)
 
@@ -117,6 +109,10 @@ class Section:
 class Layout:
     """Sections, sort orders and wavelet bases of one original mesh: what embedding and detection
     share. Built from the original alone, so the detector rebuilds exactly what the embedder used.
+
+    ``bases`` holds the wavelet operators of all sections in one batch (:class:`bnbw.Bases`), and
+    ``packed`` the sections' vertices in that batch's order: section after section, each sorted
+    by ascending norm.
     """
 
     def __init__(self, vertices, faces, sections=50, level=3, order=4, layout="angle"):
@@ -153,8 +149,8 @@ class Layout:
         column = np.minimum(((theta + math.pi) / (2 * math.pi) * columns).astype(np.int64), columns - 1)
         label = row * columns + column
         # Group by section, then sort each section by rho (both stable: ties keep index order).
-        # This is what np.lexsort((rho, label)) gives, twice as fast: numpy sorts 16-bit
-        # integers by radix, and small sorts stay in cache.
+        # This is what np.lexsort((rho, label)) gives, 3 x faster: numpy sorts 16-bit integers
+        # by radix, and small sorts stay in cache.
         by_section = np.argsort(label.astype(np.uint16) if sections <= 1 << 16 else label, kind="stable")
         bounds = np.searchsorted(label[by_section], np.arange(sections + 1))
         minimum = bnbw.min_length(order, level)
@@ -300,11 +296,6 @@ def readable_vertices(layout):
     readable[used] = (np.abs(along[used]) >= MIN_COSINE) & ~folded[used]
     readable[_boundary_vertices(faces, layout.n)] = False
     return readable
-
-
-def _dot(u, v):
-    """Dot products of (3, m) arrays of vectors."""
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
 
 
 def _face_normals(vertices, faces):

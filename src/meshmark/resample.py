@@ -259,8 +259,11 @@ class Surface:
 
 
 def _cross(u, v):
-    """Cross products of (3, k) arrays of vectors."""
-    return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+    """Cross products of (3, k) arrays of vectors (the arithmetic of ``np.cross``)."""
+    out = np.empty_like(u)
+    for axis, (i, j) in enumerate(((1, 2), (2, 0), (0, 1))):
+        np.subtract(u[i] * v[j], u[j] * v[i], out=out[axis])
+    return out
 
 
 def _dot(u, v):
