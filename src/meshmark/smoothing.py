@@ -27,6 +27,8 @@ POWERS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
 # A suspect is treated as smoothed only if one step of the uniform walk explains this share of
 # its deviation from the original (noise, quantisation and the watermark itself explain ~0).
 GATE_SHARE = 0.005
+# The test looks at no more vertices than this (an even stride of them on larger meshes).
+GATE_VERTICES = 100_000
 # ... and the whole fit this share: otherwise the suspect is left as it is.
 MIN_EXPLAINED = 0.1
 # The least-squares fit needs no more rows than this many vertices (a deterministic stride).
@@ -176,14 +178,21 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None):
     return Cancellation(original + residual, True, explained)
 
 
-def first_step(vertices, faces):
+def first_step(vertices, faces, max_vertices=GATE_VERTICES):
     """One step of the lazy uniform walk, ``((I + P) / 2 - I) vertices``, from the vertex-face
     incidence (an edge inside the mesh is met through both its faces, one on the boundary once:
     close enough to ask of a suspect whether it looks smoothed, and several times cheaper than
-    :func:`lazy_walks`). Build once per original and pass it to the cancel functions."""
+    :func:`lazy_walks`). On more than ``max_vertices`` vertices only an even stride of them gets
+    its step (the others zero): the test needs no more. Build once per original and pass it to
+    the cancel functions."""
     vertices = np.asarray(vertices, dtype=float)
     faces = np.asarray(faces, dtype=np.int64)
-    n, m = len(vertices), len(faces)
+    n = len(vertices)
+    chosen = np.zeros(n, dtype=bool)
+    chosen[:: max(1, -(-n // max_vertices))] = True
+    if not chosen.all():
+        faces = faces[chosen[faces].any(axis=1)]  # every face of a chosen vertex
+    m = len(faces)
     counts = np.bincount(faces.ravel(), minlength=n)
     incidence = scipy.sparse.csr_matrix(
         (np.ones(3 * m), np.argsort(faces.ravel(), kind="stable") // 3, np.concatenate([[0], np.cumsum(counts)])),
@@ -192,7 +201,9 @@ def first_step(vertices, faces):
     # Over a vertex's faces, the two other corners: the face sums minus the vertex itself.
     neighbours = incidence @ corner_sums - counts[:, None] * vertices
     mean = np.where(counts[:, None] > 0, neighbours / np.maximum(2 * counts, 1)[:, None], vertices)
-    return 0.5 * (mean - vertices)
+    step = 0.5 * (mean - vertices)
+    step[~chosen] = 0.0
+    return step
 
 
 def _walks(walks, original, faces):
@@ -214,10 +225,15 @@ def _unit_translation(n, axis):
 
 
 def _explained(deviation, templates):
+    """Share of ``deviation``'s squared norm that the span of ``templates`` explains (normal
+    equations: the templates are few, the rows many)."""
+    flat = deviation.ravel()
     design = np.stack([t.ravel() for t in templates], axis=1)
-    coefficients, *_ = np.linalg.lstsq(design, deviation.ravel(), rcond=None)
-    residual = deviation.ravel() - design @ coefficients
-    return 1.0 - float(residual @ residual) / float(deviation.ravel() @ deviation.ravel())
+    gram, moments = design.T @ design, design.T @ flat
+    if not np.any(gram):
+        return 0.0
+    coefficients = np.linalg.lstsq(gram, moments, rcond=None)[0]
+    return float(moments @ coefficients) / float(flat @ flat)
 
 
 @dataclass
