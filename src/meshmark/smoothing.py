@@ -156,13 +156,7 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None):
     walks = _walks(walks, original, faces)
     # Differences from the original are small, so float32 keeps them to ~1e-7 of their size
     # (far below the watermark) at half the memory of a million-vertex fit.
-    templates = []
-    for walk in walks:
-        power, smoothed = 0, original
-        for target in POWERS:
-            while power < target:
-                smoothed, power = walk @ smoothed, power + 1
-            templates.append((smoothed - original).astype(np.float32))
+    templates = [change.astype(np.float32) for change in _smoothings(walks, original)]
     rows = np.arange(0, len(original), max(1, -(-len(original) // FIT_VERTICES)))
     columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis) for axis in range(3)]
     design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
@@ -210,6 +204,17 @@ def _walks(walks, original, faces):
     if walks is None:
         return lazy_walks(original, faces)
     return walks() if callable(walks) else walks
+
+
+def _smoothings(walks, original):
+    """The change each power in :data:`POWERS` of each walk makes to the original, one at a time
+    (a million-vertex mesh holds few of them at once)."""
+    for walk in walks:
+        power, smoothed = 0, original
+        for target in POWERS:
+            while power < target:
+                smoothed, power = walk @ smoothed, power + 1
+            yield smoothed - original
 
 
 def _lazy(walk):
@@ -296,12 +301,7 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     walks = _walks(walks, original, faces)
     columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
     columns += [along[:, axis] for axis in range(3)]  # translation
-    for walk in walks:
-        power, smoothed = 0, original
-        for target in POWERS:
-            while power < target:
-                smoothed, power = walk @ smoothed, power + 1
-            columns.append(field(smoothed - original))
+    columns += [field(change) for change in _smoothings(walks, original)]
     design = np.stack(columns, axis=1)
     coefficients, *_ = np.linalg.lstsq(design, measured, rcond=None)
     residual = measured - design @ coefficients
