@@ -32,9 +32,8 @@ from scipy import stats
 
 import meshmark
 from meshmark import attacks, meshio, payload, schemes, statistics
-from meshmark.api import _Welded
+from meshmark.api import _Welded, prepare_suspect
 from meshmark.keys import Key
-from meshmark.registration import register
 
 MESHES = ["bunny.obj", "horse.ply", "venus_head.ply", "dragon_10k.obj", "fandisk.obj", "spot.obj", "teapot.obj"]
 SMALL = {"dragon_10k.obj", "fandisk.obj", "spot.obj", "teapot.obj"}  # 2.9k-10k vertices: 16-bit payload
@@ -93,8 +92,8 @@ def run_mesh(path, n_keys, scheme, log):
         for state, vertices in (("unmarked", original.vertices), ("marked", marked.vertices)):
             started = time.perf_counter()
             suspect, faces = attacks.apply(spec, vertices, original.faces, seed=1) if spec else (vertices, original.faces)
-            moved = register(suspect, faces, welded.vertices, welded.faces).transform.apply(suspect)
-            sample = scheme.resample(moved, faces, layout, params)
+            moved, moved_faces, _, _ = prepare_suspect(suspect, faces, original.vertices, original.faces, welded)
+            sample = scheme.resample(moved, moved_faces, layout, params)
             cell = {"mesh": name, "attack": attack_name, "state": state, "bits": n_bits}
             for i in range(n_keys):
                 key = trial_key(name, attack_name, state, i)

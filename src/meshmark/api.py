@@ -363,6 +363,46 @@ class Detection:
         meshio.write_mesh(path, self.original.vertices, self.original.faces, vertex_colors=colors, force=force)
 
 
+_NO_REGISTRATION = {"rotation_degrees": 0.0, "scale": 1.0, "translation": [0.0, 0.0, 0.0], "rms": None, "overlap": None}
+
+
+def prepare_suspect(suspect_vertices, suspect_faces, original_vertices, original_faces, welded=None, *,
+                    registration=True):
+    """The key-independent first step of non-blind detection: the suspect in the welded original's
+    frame and indexing.
+
+    The suspect is registered onto the original (unless ``registration`` is False). A copy with
+    the file's own connectivity while the original has duplicate vertices (UV seams, STL soups)
+    is registered on the file's mesh, its smoothing fitted there (a smoothing opens seams the
+    welded mesh does not have), and it is then welded as the original was.
+
+    Returns
+    -------
+    (vertices, faces, registration report, share of the change the seamed fit took out or None)
+    """
+    welded = welded or _Welded.of(original_vertices, original_faces)
+    reference = (welded.vertices, welded.faces)
+    seamed = (len(welded.vertices) < len(original_vertices) and len(suspect_vertices) == len(original_vertices)
+              and np.array_equal(suspect_faces, original_faces))
+    if seamed:
+        reference = (original_vertices, original_faces)
+    report = dict(_NO_REGISTRATION)
+    if registration:
+        reg = register(suspect_vertices, suspect_faces, *reference)
+        suspect_vertices = reg.transform.apply(suspect_vertices)
+        report = {
+            "rotation_degrees": float(reg.transform.angle_degrees),
+            "scale": float(reg.transform.scale),
+            "translation": [float(t) for t in reg.transform.translation],
+            "rms": float(reg.rms),
+            "overlap": float(reg.overlap),
+        }
+    if not seamed:
+        return suspect_vertices, suspect_faces, report, None
+    fit = cancel_smoothing(suspect_vertices, original_vertices, original_faces)
+    return welded.merge(fit.vertices), welded.faces, report, (fit.explained if fit.applied else None)
+
+
 def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEFAULT_FALSE_ALARM,
            registration=True, scheme=None, progress=None) -> Detection:
     """Decide whether ``suspect`` carries the watermark that ``key`` put in ``original``.
@@ -440,34 +480,14 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
 
     started = time.perf_counter()
     step("register")
-    suspect_vertices, suspect_faces = suspect_mesh.vertices, suspect_mesh.faces
-    reg_report = {"rotation_degrees": 0.0, "scale": 1.0, "translation": [0.0, 0.0, 0.0], "rms": None, "overlap": None}
     if not np.ptp(suspect_mesh.vertices, axis=0).any():
         raise MeshFileError(suspect_mesh.name, "has no extent: all its vertices coincide")
-    seams_cancelled = None
-    reference = (welded.vertices, welded.faces) if welded is not None else None
-    seamed = (welded is not None and not chosen.blind and len(welded.vertices) < len(original_mesh.vertices)
-              and len(suspect_vertices) == len(original_mesh.vertices) and np.array_equal(suspect_faces, original_mesh.faces))
-    if seamed:
-        # A copy with the file's own connectivity, seams and all (a smoothing opens seams the
-        # welded mesh does not have): register it and fit its smoothing on the file's mesh.
-        reference = (original_mesh.vertices, original_mesh.faces)
-    # A blind scheme reads the suspect as it is (its features are invariant to similarity).
-    if registration and welded is not None and not chosen.blind:
-        reg = register(suspect_vertices, suspect_faces, *reference)
-        suspect_vertices = reg.transform.apply(suspect_vertices)
-        reg_report = {
-            "rotation_degrees": float(reg.transform.angle_degrees),
-            "scale": float(reg.transform.scale),
-            "translation": [float(t) for t in reg.transform.translation],
-            "rms": float(reg.rms),
-            "overlap": float(reg.overlap),
-        }
-    if seamed:
-        fit = cancel_smoothing(suspect_vertices, original_mesh.vertices, original_mesh.faces)
-        seams_cancelled = fit.explained if fit.applied else None
-        # ... then weld it as the original was, to be read vertex by vertex.
-        suspect_vertices, suspect_faces = welded.merge(fit.vertices), welded.faces
+    if welded is not None and not chosen.blind:
+        suspect_vertices, suspect_faces, reg_report, seams_cancelled = prepare_suspect(
+            suspect_mesh.vertices, suspect_mesh.faces, original_mesh.vertices, original_mesh.faces, welded,
+            registration=registration)
+    else:  # a blind scheme reads the suspect as it is (its features are invariant to similarity)
+        suspect_vertices, suspect_faces, reg_report, seams_cancelled = suspect_mesh.vertices, suspect_mesh.faces, dict(_NO_REGISTRATION), None
     timing["register"] = time.perf_counter() - started
 
     started = time.perf_counter()
