@@ -349,8 +349,11 @@ def _detect_one(suspect, original, secret, record_path, message, false_alarm, sc
             ("message", "n/a" if report.message_ok is None else (repr(report.message) if report.message_ok else "CRC fails")),
             ("tampered", f"{100 * report.tampered_fraction:.1f} % of readable vertices"),
             ("registration", f"rotation {r['rotation_degrees']:.2f} deg, scale {r['scale']:.4f}"),
-            ("time", f"{report.timing['total']:.2f} s"),
         ]
+        fits = report.evidence.get("smoothing_cancelled") or {}
+        if fits:  # the suspect was smoothed: say how much of its change the original's smoothing explained
+            rows.append(("smoothing taken out", ", ".join(f"{100 * share:.1f} % ({stage})" for stage, share in fits.items())))
+        rows.append(("time", f"{report.timing['total']:.2f} s"))
         click.echo(_table(rows, ["detection", ""]))
         for warning in report.warnings:
             click.echo(f"note: {warning}")
