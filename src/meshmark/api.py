@@ -17,6 +17,7 @@ Examples
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import time
@@ -205,7 +206,7 @@ class EmbedResult:
 
 
 def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme="bnbw",
-          max_message_bytes=payloads.DEFAULT_MAX_MESSAGE_BYTES, measure=True, **params) -> EmbedResult:
+          max_message_bytes=payloads.DEFAULT_MAX_MESSAGE_BYTES, measure=True, mrms=None, **params) -> EmbedResult:
     """Watermark a mesh.
 
     Parameters
@@ -225,7 +226,14 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme="bn
         ``mode`` ("additive" or "paper"), ``strength`` (RMS displacement / bbox diagonal,
         1e-4), ``alpha`` (paper mode only; 0.03 when no strength is given), ``layout``
         ("angle" or "area").
+    mrms : float, optional
+        A distortion budget as the field measures it, the MRMS surface distance / bbox
+        diagonal (e.g. 1e-4): the scheme's ``strength`` is searched, starting from the one
+        given, until the measured MRMS lies in [0.97, 1] x ``mrms`` (:func:`embed_within_mrms`).
     """
+    if mrms is not None:
+        return embed_within_mrms(mesh, key, mrms, message=message, bits=bits, scheme=scheme,
+                                 max_message_bytes=max_message_bytes, **params)
     started = time.perf_counter()
     source = _as_mesh(mesh, "mesh")
     key = as_key(key)
@@ -361,6 +369,96 @@ class Detection:
             if source is not None and source.source is not None and _same_path(path, source.source.path):
                 raise MeshFileError(path, "the tamper map cannot replace the original or the suspect; choose another path")
         meshio.write_mesh(path, self.original.vertices, self.original.faces, vertex_colors=colors, force=force)
+
+
+def embed_within_mrms(mesh, key, mrms, *, tolerance=0.03, attempts=8, stats=None, **settings):
+    """Embed with the strongest ``strength`` whose measured MRMS lies in
+    ``[mrms (1 - tolerance), mrms]``.
+
+    MRMS grows about linearly with the displacement, so a proportional correction usually lands
+    in the window at once; the paper's rule, whose spikes fold the surface, is not that regular,
+    so once the budget is bracketed the search bisects. A strength the scheme refuses (cho2007
+    refuses one below the displacement its payload needs at least) counts as too weak: the
+    search doubles it, then bisects between the refused and the accepted strengths. When even
+    the weakest accepted embedding exceeds the budget after a refusal, the budget is out of the
+    scheme's reach and a ParameterError says so with the measured MRMS.
+
+    Parameters
+    ----------
+    mesh, key, **settings
+        As for :func:`embed`; ``settings["strength"]`` is where the search starts (default
+        ``mrms``, since the MRMS of a displacement is at most its RMS).
+    mrms : float
+        The budget, MRMS / bbox diagonal, in (0, 1e-2].
+    stats : dict, optional
+        Receives ``calls``, the number of embeddings made.
+
+    Returns
+    -------
+    EmbedResult
+        ``info["mrms_search"]`` holds the target and the number of embeddings.
+    """
+    if isinstance(mrms, bool) or not isinstance(mrms, (int, float, np.floating)) or not 0 < mrms <= 1e-2:
+        raise ParameterError(f"mrms (MRMS surface distance / bbox diagonal) must be in (0, 1e-2], got {mrms!r}")
+    scheme = settings.get("scheme", "bnbw")
+    if "strength" not in schemes.get(scheme).defaults:
+        raise ParameterError(f"scheme {scheme} takes no strength, so an MRMS budget cannot be searched")
+    if settings.get("alpha") is not None:
+        raise ParameterError("give an MRMS budget or alpha, not both")
+    if isinstance(mesh, (str, os.PathLike)):
+        mesh = _as_mesh(mesh, "mesh")  # load the file once for all the attempts
+    key = as_key(key)
+    stats = {} if stats is None else stats
+    stats["calls"] = 0
+    settings = {**settings, "measure": True}
+    settings["strength"] = float(settings.get("strength") or mrms)
+    target = float(mrms)
+    aim = target * (1 - tolerance / 2)  # the middle of the window
+    below = above = None  # (strength, result) closest to the budget from either side
+    refused = first_refusal = result = None  # refused: (largest refused strength, its error)
+    for attempt in range(attempts + 1):
+        stats["calls"] += 1
+        try:
+            result = embed(mesh, key, **settings)
+        except ParameterError as error:
+            if refused is None or settings["strength"] > refused[0]:
+                refused = (settings["strength"], error)
+            first_refusal = first_refusal or error
+            result = None
+        if result is not None:
+            achieved = result.distortion["mrms"]
+            if achieved <= target and (below is None or achieved > below[1].distortion["mrms"]):
+                below = (settings["strength"], result)
+            if achieved > target and (above is None or settings["strength"] < above[0]):
+                above = (settings["strength"], result)
+            if target * (1 - tolerance) <= achieved <= target:
+                break
+        if attempt == attempts:
+            break
+        if below and above:
+            settings["strength"] = math.sqrt(below[0] * above[0])
+        elif above and refused and refused[0] < above[0]:
+            settings["strength"] = math.sqrt(refused[0] * above[0])
+        elif result is None:
+            if settings["strength"] >= 1e-2:
+                break
+            settings["strength"] = float(min(settings["strength"] * 2, 1e-2))
+        else:
+            settings["strength"] = float(np.clip(settings["strength"] * aim / achieved, 1e-7, 1e-2))
+    if below:
+        chosen = below[1]
+    elif above is None:
+        raise first_refusal
+    elif refused is not None:
+        raise ParameterError(
+            f"{scheme} cannot carry {settings.get('bits')} bits within MRMS {target:g}: the weakest embedding "
+            f"it accepted (strength {above[0]:.3g}) has MRMS {above[1].distortion['mrms']:.3g}, and it "
+            f"refused strength {refused[0]:.3g} ({refused[1]})")
+    else:
+        chosen = result if result is not None else above[1]
+    if isinstance(getattr(chosen, "info", None), dict):
+        chosen.info["mrms_search"] = {"target": target, "embeddings": stats["calls"]}
+    return chosen
 
 
 _NO_REGISTRATION = {"rotation_degrees": 0.0, "scale": 1.0, "translation": [0.0, 0.0, 0.0], "rms": None, "overlap": None}

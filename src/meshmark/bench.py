@@ -407,75 +407,21 @@ def scheme_params(scheme, mode, strength):
 
 
 def embed_setting(mesh, key, scheme, mode, strength, bits, *, tolerance=0.03, attempts=8, stats=None):
-    """Embed at a setting. For ``mrms=M`` search the RMS strength whose measured MRMS lies in
-    ``[M (1 - tolerance), M]``, and keep the strongest embedding within the budget.
-
-    MRMS grows about linearly with the displacement, so a proportional correction usually lands
-    in the window at once; the paper's rule, whose spikes fold the surface, is not that regular,
-    so once the budget is bracketed the search bisects. A strength the scheme refuses (cho2007
-    refuses one below the displacement its payload needs at least) counts as too weak: the
-    search doubles it, then bisects between the refused and the accepted strengths. When even
-    the weakest accepted embedding exceeds the budget after a refusal, the budget is out of the
-    scheme's reach and a ParameterError says so with the measured MRMS.
+    """Embed at a setting; for ``mrms=M`` through :func:`meshmark.api.embed_within_mrms`, which
+    searches the strength until the measured MRMS lies in ``[M (1 - tolerance), M]``.
 
     ``stats``, a dict, receives ``calls``: how many embeddings were made.
     """
     stats = {} if stats is None else stats
-    stats["calls"] = 0
     params = scheme_params(scheme, mode, strength)
     kind, _, value = strength.rpartition("=")
-
-    def attempt_embed():
-        stats["calls"] += 1
-        return api.embed(mesh.data, key, bits=bits, scheme=scheme, **params)
-
     if kind != "mrms":
-        return attempt_embed()
+        stats["calls"] = 1
+        return api.embed(mesh.data, key, bits=bits, scheme=scheme, **params)
     if "strength" not in params:
         raise ParameterError(f"scheme {scheme} takes no strength, so mrms=M cannot be searched")
-    target = float(value)
-    aim = target * (1 - tolerance / 2)  # the middle of the window
-    below = above = None  # (strength, result) closest to the budget from either side
-    refused = None  # (largest refused strength, its error)
-    first_refusal = None
-    for attempt in range(attempts + 1):
-        try:
-            result = attempt_embed()
-        except ParameterError as error:
-            if refused is None or params["strength"] > refused[0]:
-                refused = (params["strength"], error)
-            first_refusal = first_refusal or error
-            result = None
-        if result is not None:
-            achieved = result.distortion["mrms"]
-            if achieved <= target and (below is None or achieved > below[1].distortion["mrms"]):
-                below = (params["strength"], result)
-            if achieved > target and (above is None or params["strength"] < above[0]):
-                above = (params["strength"], result)
-            if target * (1 - tolerance) <= achieved <= target:
-                break
-        if attempt == attempts:
-            break
-        if below and above:
-            params["strength"] = math.sqrt(below[0] * above[0])
-        elif above and refused and refused[0] < above[0]:
-            params["strength"] = math.sqrt(refused[0] * above[0])
-        elif result is None:
-            if params["strength"] >= 1e-2:
-                break
-            params["strength"] = float(min(params["strength"] * 2, 1e-2))
-        else:
-            params["strength"] = float(np.clip(params["strength"] * aim / achieved, 1e-7, 1e-2))
-    if below:
-        return below[1]
-    if above is None:
-        raise first_refusal
-    if refused is not None:
-        raise ParameterError(
-            f"{scheme} cannot carry {bits} bits within MRMS {target:g}: the weakest embedding it "
-            f"accepted (strength {above[0]:.3g}) has MRMS {above[1].distortion['mrms']:.3g}, and it "
-            f"refused strength {refused[0]:.3g} ({refused[1]})")
-    return result if result is not None else above[1]
+    return api.embed_within_mrms(mesh.data, key, float(value), tolerance=tolerance, attempts=attempts, stats=stats,
+                                 bits=bits, scheme=scheme, **params)
 
 
 def _attack(case, vertices, faces, trial):

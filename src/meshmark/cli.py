@@ -148,6 +148,8 @@ def catalogue_options(command):
 @click.option("--message", help="UTF-8 message to carry (up to 16 bytes); default: 64 key-derived bits.")
 @click.option("--bits", type=int, default=64, show_default=True, help="Length of the key-derived payload.")
 @click.option("--strength", type=float, help="Target RMS vertex displacement / bbox diagonal [default 1e-4].")
+@click.option("--mrms", type=float, help="Distortion budget as the field measures it, MRMS surface distance / bbox "
+              "diagonal (e.g. 1e-4): the strength is searched to spend it (a few embeddings).")
 @click.option("--mode", type=click.Choice(["additive", "paper"]), help="bnbw: modulation rule [default additive].")
 @click.option("--alpha", type=float, help="bnbw --mode paper: the paper's factor (0.03 if no --strength); cho2007: its strength factor.")
 @click.option("--sections", type=int, help="bnbw: angular sections [default 50].")
@@ -164,7 +166,7 @@ def catalogue_options(command):
 @catalogue_options
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @friendly_errors
-def embed(inputs, output, key, key_file, message, bits, strength, mode, alpha, sections, level, order,
+def embed(inputs, output, key, key_file, message, bits, strength, mrms, mode, alpha, sections, level, order,
           layout, extra, scheme, record_path, force, allow_float32, jobs, scheduler, as_json):
     """Watermark IN and write OUT plus its record OUT.meshmark.json.
 
@@ -175,7 +177,7 @@ def embed(inputs, output, key, key_file, message, bits, strength, mode, alpha, s
     from . import batch
 
     secret = _key(key, key_file)
-    given = {"strength": strength, "mode": mode, "alpha": alpha, "sections": sections, "level": level,
+    given = {"strength": strength, "mrms": mrms, "mode": mode, "alpha": alpha, "sections": sections, "level": level,
              "order": order, "layout": layout}
     params = {name: value for name, value in given.items() if value is not None}
     params.update(_name_values(extra))

@@ -167,3 +167,18 @@ def test_tamper_map_marks_the_cropped_region(tmp_path):
     assert len(colors) == len(v)
     red = (colors[:, 0] == 255) & (colors[:, 1] == 0)
     assert 0.2 < red.mean() < 0.45
+
+
+def test_an_mrms_budget_is_spent_and_not_exceeded():
+    blob = demo_mesh(subdivisions=4)
+    marked = meshmark.embed(blob, KEY, bits=32, mrms=1e-4)
+    assert 0.97e-4 <= marked.distortion["mrms"] <= 1e-4
+    assert marked.info["mrms_search"]["embeddings"] >= 1
+    report = meshmark.detect((marked.vertices, blob[1]), blob, KEY, record=marked.record)
+    assert report.detected and report.ber == 0.0
+
+
+@pytest.mark.parametrize("bad, words", [(0.0, "must be in (0, 1e-2]"), (0.5, "must be in (0, 1e-2]"), ("1e-4", "must be in")])
+def test_a_bad_mrms_budget_says_the_valid_range(bad, words):
+    with pytest.raises(meshmark.ParameterError, match=words.replace("(", r"\(").replace("]", r"\]")):
+        meshmark.embed(demo_mesh(subdivisions=3), KEY, mrms=bad)

@@ -137,3 +137,16 @@ def test_demo_runs_and_detects_without_attack():
     report = json.loads(result.output)
     assert report["results"][0]["detected"] and report["results"][0]["ber"] == 0.0
     assert not report["wrong_key_detected"]
+
+
+def test_embed_spends_an_mrms_budget(tmp_path):
+    vertices, faces = demo_mesh(subdivisions=4)
+    source = tmp_path / "blob.obj"
+    source.write_text("".join(f"v {float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in vertices)
+                      + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces))
+    result = CliRunner().invoke(main, ["embed", str(source), "-o", str(tmp_path / "out.obj"), "--key", "k",
+                                       "--mrms", "1e-4", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output)
+    assert 0.97e-4 <= report["distortion"]["mrms"] <= 1e-4
+    assert meshio.load_mesh(tmp_path / "out.obj").vertices.shape == vertices.shape
