@@ -78,3 +78,29 @@ def test_info_on_something_else_is_one_line_and_exit_2(tmp_path, content, proble
     result = run("info", path)
     assert result.exit_code == 2 and problem in result.output and len(result.output.splitlines()) == 1
     assert run("info", tmp_path / "missing.json").exit_code == 2
+
+
+def test_info_on_a_catalogue_index_says_version_originals_signature_and_size(tmp_path):
+    from meshmark.catalogue import VERSION, Catalogue
+
+    for seed in (1, 2):
+        io.write_mesh(tmp_path / f"part{seed}.ply", *demo_mesh(subdivisions=2, seed=seed))
+    Catalogue.build([tmp_path]).save(tmp_path / "parts.mmi")
+    result = run("info", tmp_path / "parts.mmi", "--json")
+    assert result.exit_code == 0, result.output
+    facts = json.loads(result.output)
+    size = (tmp_path / "parts.mmi").stat().st_size
+    assert facts["kind"] == "catalogue index" and facts["format_version"] == VERSION and facts["originals"] == 2
+    assert facts["first_originals"] == ["part1.ply", "part2.ply"] and facts["bytes"] == size
+    assert facts["signature"]["descriptor"] == "sh" and facts["bytes_per_original"] == size / 2
+    text = run("info", tmp_path / "parts.mmi").output
+    assert f"version {VERSION}, checksum verified" in text and "2 (first: part1.ply, part2.ply)" in text
+    # A corrupt index (one byte changed) and a foreign file named .mmi: one line naming the file, exit 2.
+    data = bytearray((tmp_path / "parts.mmi").read_bytes())
+    data[len(data) // 2] ^= 1
+    (tmp_path / "bad.mmi").write_bytes(bytes(data))
+    (tmp_path / "foreign.mmi").write_bytes(b"hello")
+    for name, problem in (("bad.mmi", "checksum does not match"), ("foreign.mmi", "is not a meshmark catalogue index")):
+        result = run("info", tmp_path / name)
+        assert result.exit_code == 2 and problem in result.output and name in result.output
+        assert len(result.output.splitlines()) == 1

@@ -186,6 +186,8 @@ class Catalogue:
         self.entries: list[Entry] = []
         self.signatures = np.zeros((0, self.spec.parts, self.spec.size), dtype=np.uint8)
         self.last_update: UpdateReport | None = None
+        #: The header of the file this catalogue was loaded from (format, version, created, ...).
+        self.header: dict = {}
         self._norms = None
 
     def __len__(self):
@@ -447,6 +449,7 @@ class Catalogue:
         catalogue = cls(spec)
         catalogue.entries = entries
         catalogue.signatures = stored
+        catalogue.header = {k: v for k, v in header.items() if k != "arrays"}
         return catalogue
 
     @staticmethod

@@ -255,9 +255,10 @@ def keygen(output, force, as_json):
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @friendly_errors
 def info(path, key, key_file, as_json):
-    """Say what FILE is: a record, a mesh with its record beside it, a copies manifest or a key
-    file; its scheme, parameters, payload, key fingerprint and original, and, with --key or
-    --key-file, whether its MAC verifies."""
+    """Say what FILE is: a record, a mesh with its record beside it, a copies manifest, a key
+    file or a catalogue index; its scheme, parameters, payload, key fingerprint and original,
+    and, with --key or --key-file, whether its MAC verifies (for an index: its format version,
+    originals, signature and size)."""
     from . import info as about
 
     secret = _key(key, key_file) if _key_given(key, key_file) else None

@@ -1,15 +1,13 @@
 """``meshmark info FILE``: what a meshmark file is, without detecting anything.
 
 For a record (``NAME.meshmark.json``), a mesh with its record beside it, a copies manifest
-(``NAME.copies.json``) or a key file: what it is, the scheme and its parameters, the payload's
+(``NAME.copies.json``), a key file or a catalogue index (``meshmark index``, ``.mmi``): what it is, the scheme and its parameters, the payload's
 kind and size, the key fingerprint, whether the MAC verifies with a given key, and which
 original it belongs to (for a mesh: whether the file is that original, its watermarked copy,
-or neither). The answer is a dict of plain values (``--json`` prints it as it is) and
-:func:`lines` turns it into text for people.
-
-Catalogue index files (``meshmark index``, issue 13) are not described yet: their module did
-not exist when this one was written; a JSON file of an unknown format says which format it
-names.
+or neither; for an index: its format version, number of originals, signature and size,
+after checking its checksum). The answer is a dict of plain values (``--json`` prints it as it
+is) and :func:`lines` turns it into text for people. A JSON file of an unknown format says
+which format it names.
 """
 from __future__ import annotations
 
@@ -26,7 +24,7 @@ MAX_JSON_BYTES = 64 * 1024 * 1024
 
 def describe(path, key=None):
     """What ``path`` is, as a dict: ``kind`` (``record``, ``mesh``, ``copies manifest``,
-    ``key file``) and what meshmark knows of it.
+    ``key file``, ``catalogue index``) and what meshmark knows of it.
 
     Parameters
     ----------
@@ -39,12 +37,19 @@ def describe(path, key=None):
     ------
     MeshFileError
         The file is missing, or is neither a mesh nor a meshmark file.
+    IndexFileError
+        The file is named or starts like a catalogue index but is corrupt, foreign or of
+        another format version.
     """
     path = Path(path)
     if not path.exists():
         raise MeshFileError(path, "no such file")
     if path.is_dir():
         raise MeshFileError(path, "is a folder; give a record, a mesh or a manifest")
+    from .catalogue import SUFFIX as INDEX_SUFFIX, Catalogue
+
+    if path.suffix.lower() == INDEX_SUFFIX or Catalogue.looks_like_index(path):
+        return _describe_index(path)
     if path.suffix.lower() == ".json":
         return _describe_json(path, _read_json(path), key)
     if path.suffix.lower()[1:] in io.FORMATS:
@@ -76,6 +81,13 @@ def lines(info):
         ]
         if record.get("distortion_text"):
             rows.append(("distortion", record["distortion_text"]))
+    if info["kind"] == "catalogue index":
+        rows += [("format", f"version {info['format_version']}, checksum verified"),
+                 ("originals", f"{info['originals']:,}" + (f" (first: {', '.join(info['first_originals'])})"
+                                                           if info["first_originals"] else "")),
+                 ("signature", info["signature_text"]),
+                 ("size", f"{info['bytes']:,} bytes ({info['bytes_per_original']:,.0f} per original)"),
+                 ("made", f"{info['created']} by meshmark {info['meshmark']}")]
     if "key_fingerprint" in info:
         rows.append(("key fingerprint", info["key_fingerprint"]))
     if "mac" in info:
@@ -172,6 +184,33 @@ def _describe_mesh(path, key):
                                 "has changed since embedding: detect it against the original)")
     info["what"] += " with its meshmark record beside it"
     return info
+
+
+def _describe_index(path):
+    from .catalogue import Catalogue
+
+    catalogue = Catalogue.load(path)  # checks the magic, the version and the checksum
+    spec = catalogue.spec
+    size = path.stat().st_size
+    if spec.directions:
+        parts = (f"the whole surface and {spec.directions} directions x {len(spec.fractions)} area shares "
+                 f"({', '.join(f'{f:g}' for f in spec.fractions)})")
+    else:
+        parts = "the whole surface only"
+    if spec.descriptor == "sh":
+        numbers = f"{len(spec.shells) + 1} shells x {spec.degrees} spherical-harmonic degrees"
+    else:
+        numbers = f"{spec.bins} bins"
+    text = (f"{spec.descriptor} of {parts}: {spec.parts} descriptors of {spec.size} bytes ({numbers}), "
+            f"{spec.parts * spec.size:,} bytes per original; about {spec.points} surface points")
+    n = len(catalogue)
+    return {"kind": "catalogue index", "path": str(path),
+            "what": f"a meshmark catalogue index (shape signatures of {n:,} originals, for 'meshmark detect --catalogue')",
+            "format_version": int(catalogue.header.get("version", 0)), "originals": n,
+            "first_originals": [Path(e.path).name for e in catalogue.entries[:3]],
+            "signature": spec.to_dict(), "signature_text": text,
+            "bytes": size, "bytes_per_original": size / n if n else float(size),
+            "created": catalogue.header.get("created", "?"), "meshmark": catalogue.header.get("meshmark", "?")}
 
 
 def _key_file(path):
