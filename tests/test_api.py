@@ -255,3 +255,67 @@ def test_a_message_whose_tag_checks_is_evidence_when_the_pilot_falls_short(messa
     report = meshmark.detect((marked.vertices, f), (v, f), KEY, record=marked.record)
     assert report.message == "ACME 2026" and report.message_ok
     assert report.detected and report.p_false_positive == 2.0 ** -31
+
+
+def _box(extents=(1.0, 0.6, 0.3), size=0.02):
+    import trimesh
+
+    box = trimesh.creation.box(extents=extents).subdivide_to_size(size)
+    return np.asarray(box.vertices, float), np.asarray(box.faces)
+
+
+def _half_turn_reordered(vertices, faces, seed):
+    """The copy turned half round its own centre about z (a symmetry of a box), re-ordered."""
+    centre = vertices.mean(axis=0)
+    turned = (vertices - centre) * [-1.0, -1.0, 1.0] + centre
+    order = np.random.default_rng(seed).permutation(len(vertices))
+    return turned[order], np.argsort(order)[faces]
+
+
+def test_a_symmetric_part_turned_by_its_symmetry_is_detected_with_the_p_value_corrected():
+    """A box's half turn maps its surface onto itself, so registration alone would read the
+    copy in the unturned pose, where no mark is; every pose the symmetry allows is read and the
+    best p-value is multiplied by their number."""
+    vertices, faces = _box()
+    marked = meshmark.embed((vertices, faces), KEY, measure=False)
+    report = meshmark.detect(_half_turn_reordered(marked.vertices, marked.faces, 1), (vertices, faces), KEY,
+                             record=marked.record)
+    assert report.detected and report.ber == 0.0
+    assert report.registration["symmetric_poses"] == 4
+    assert report.registration["symmetric_pose"] >= 1
+    uncorrected = 2 * min(report.evidence["p_bits"], report.evidence["p_slots"])
+    assert report.p_false_positive == pytest.approx(min(1.0, 4 * uncorrected), rel=1e-12)
+
+
+def test_an_unmarked_symmetric_part_is_not_detected_in_any_pose():
+    vertices, faces = _box()
+    marked = meshmark.embed((vertices, faces), KEY, measure=False)
+    from meshmark import attacks
+
+    unmarked = attacks.apply("similarity+reorder", vertices, faces, seed=2)
+    report = meshmark.detect(unmarked, (vertices, faces), KEY, record=marked.record)
+    assert not report.detected
+    assert report.registration["symmetric_poses"] == 4
+
+
+def test_a_thin_plate_is_marked_and_read_after_noise_while_a_nearly_flat_sheet_is_refused_saying_why(tmp_path):
+    """A plate 1 % thick carries the mark (the rim and the two faces read it); an open sheet
+    with a relief of 1e-3 cannot, and saving it refuses, says why, and writes nothing."""
+    from meshmark import attacks
+    from meshmark.errors import MeshFileError
+
+    vertices, faces = _box(extents=(1.0, 1.0, 0.01))
+    marked = meshmark.embed((vertices, faces), KEY)
+    marked.save(tmp_path / "plate.ply")
+    noisy = attacks.apply("noise:0.001", marked.vertices, marked.faces, seed=1)
+    assert meshmark.detect(noisy, (vertices, faces), KEY, record=marked.record).detected
+
+    n = 80
+    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    sheet = np.c_[x.ravel(), y.ravel(), 1e-3 * np.random.default_rng(0).standard_normal(n * n)]
+    index = np.arange(n * n).reshape(n, n)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
+    sheet_faces = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+    with pytest.raises(MeshFileError, match="nearly flat"):
+        meshmark.embed((sheet, sheet_faces), KEY).save(tmp_path / "sheet.ply")
+    assert not (tmp_path / "sheet.ply").exists() and not list(tmp_path.glob("sheet*"))

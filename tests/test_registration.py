@@ -238,3 +238,32 @@ def test_original_without_surface_area_raises_parameter_error():
     flat = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
     with pytest.raises(ParameterError):
         register(flat, None, flat, np.array([[0, 1, 2], [1, 2, 3]]))
+
+
+def _box(extents=(1.0, 0.6, 0.3), size=0.05):
+    box = trimesh.creation.box(extents=extents).subdivide_to_size(size)
+    return np.asarray(box.vertices, float), np.asarray(box.faces)
+
+
+def test_a_box_fits_in_each_of_its_four_poses_and_registration_lists_the_other_three():
+    """A 1 x 0.6 x 0.3 box maps onto itself by a half turn about each of its axes: geometry
+    cannot choose, so the three other poses come back as alternatives (each a half turn away)."""
+    vertices, faces = _box()
+    move = _random_similarity(np.random.default_rng(5), scale=2.0)
+    order = np.random.default_rng(6).permutation(len(vertices))
+    inverse = np.argsort(order)
+    result = register(move.apply(vertices)[order], inverse[faces], vertices, faces)
+    assert len(result.alternatives) == 3
+    relative = [alternative.after(result.transform.inverse()) for alternative in result.alternatives]
+    assert all(abs(turn.angle_degrees - 180.0) < 1e-6 for turn in relative)
+    # One of the four poses is the move undone, to machine precision.
+    errors = [np.abs(pose.after(move).rotation - np.eye(3)).max() for pose in (result.transform, *result.alternatives)]
+    assert min(errors) < 1e-9
+
+
+def test_an_asymmetric_shape_has_no_alternative_pose():
+    vertices, faces = _bumpy_ellipsoid()
+    move = _random_similarity(np.random.default_rng(7))
+    order = np.random.default_rng(8).permutation(len(vertices))
+    assert register(move.apply(vertices)[order], np.argsort(order)[faces], vertices, faces).alternatives == ()
+    assert register(move.apply(vertices), faces, vertices, faces, symmetric=False).alternatives == ()

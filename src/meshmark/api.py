@@ -498,42 +498,68 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     step("register")
     if not np.ptp(suspect_mesh.vertices, axis=0).any():
         raise MeshFileError(suspect_mesh.name, "has no extent: all its vertices coincide")
-    suspect_vertices, suspect_faces, reg_report, seams_cancelled = chosen.prepare_suspect(
+    poses = chosen.suspect_poses(
         suspect_mesh.vertices, suspect_mesh.faces, original_mesh.vertices if original_mesh else None,
         original_mesh.faces if original_mesh else None, welded, registration=registration)
     timing["register"] = time.perf_counter() - started
 
     started = time.perf_counter()
     step("resample and decode")
-    try:
-        extraction = chosen.extract(suspect_vertices, suspect_faces,
-                                    welded.vertices if welded else None, welded.faces if welded else None,
-                                    key, n_bits, params, expected_bits=expected, options=detector)
-    except ParameterError as error:  # the parameters are the record's: name it (or the suspect)
-        raise ParameterError(f"{where or suspect_mesh.name}: {error}") from None
-    timing.update({f"extract_{k}": v for k, v in extraction.timing.items()})
-    if seams_cancelled is not None:
-        extraction.findings.setdefault("smoothing_cancelled", {})["file vertices"] = seams_cancelled
+
+    def read(pose):
+        """Extract and decide one pose of the suspect."""
+        pose_vertices, pose_faces, _, seams_cancelled = pose
+        try:
+            extraction = chosen.extract(pose_vertices, pose_faces,
+                                        welded.vertices if welded else None, welded.faces if welded else None,
+                                        key, n_bits, params, expected_bits=expected, options=detector)
+        except ParameterError as error:  # the parameters are the record's: name it (or the suspect)
+            raise ParameterError(f"{where or suspect_mesh.name}: {error}") from None
+        if seams_cancelled is not None:
+            extraction.findings.setdefault("smoothing_cancelled", {})["file vertices"] = seams_cancelled
+        bits = extraction.bits
+        pose_notes = []
+        decoded_message = message_ok = message_verified = None
+        if kind == "key":
+            decision = statistics.decide(bits, expected, extraction.terms, false_alarm / len(poses))
+            if message is not None:
+                pose_notes.append("the copy carries a key payload, not a message; --message was not checked")
+        else:
+            # Whether the mark is there is decided on the pilot alone: the exact bound holds
+            # whatever the message, and whether or not it can be read.
+            pilot = payloads.key_bits(key, channels.pilot).bits
+            terms = decoding.evidence_terms(extraction.unit_evidence, extraction.bit_of_unit, pilot,
+                                            channels.pilot_slice)
+            decision = statistics.decide(bits[channels.pilot_slice], pilot, terms, false_alarm / len(poses))
+            decoded_message, message_ok = payloads.read_message(key, extraction.scores, channels)
+            if message_ok:
+                # A message whose keyed tag checks is evidence of its own: by chance 2^-32.
+                decision = statistics.either(decision, 2.0 ** -payloads.TAG_BITS, false_alarm / len(poses))
+            if message is not None:
+                message_verified, message_ok, note = _verify_message(key, message, decoded_message, message_ok,
+                                                                     extraction.scores, channels, false_alarm)
+                pose_notes += [note] if note else []
+        return extraction, decision, decoded_message, message_ok, message_verified, pose_notes
+
+    # A symmetric original fits the suspect in several poses and only one carries the mark: each
+    # is read at false_alarm / poses and the best one's p-value is multiplied by their number
+    # (Bonferroni), so the bound holds whichever pose the registration put first.
+    readings = []
+    for pose in poses:
+        readings.append(read(pose))
+        if len(poses) > 1 and readings[-1][1].detected:
+            break  # poses after a success cannot lower the corrected p-value below the bound's use
+    best = min(range(len(readings)), key=lambda k: readings[k][1].p_value)
+    extraction, decision, decoded_message, message_ok, message_verified, pose_notes = readings[best]
+    suspect_vertices, suspect_faces, reg_report, _ = poses[best]
+    notes += pose_notes
+    if len(poses) > 1:
+        p_value = min(1.0, len(poses) * decision.p_value)
+        decision = statistics.Decision(bool(p_value <= false_alarm), p_value, decision.correlation, decision.ber,
+                                       decision.p_bits, decision.p_slots, decision.z)
+        reg_report = {**reg_report, "symmetric_poses": len(poses), "symmetric_poses_read": len(readings)}
     bits = extraction.bits
-    decoded_message = message_ok = message_verified = None
-    if kind == "key":
-        decision = statistics.decide(bits, expected, extraction.terms, false_alarm)
-        if message is not None:
-            notes.append("the copy carries a key payload, not a message; --message was not checked")
-    else:
-        # Whether the mark is there is decided on the pilot alone: the exact bound holds
-        # whatever the message, and whether or not it can be read.
-        pilot = payloads.key_bits(key, channels.pilot).bits
-        terms = decoding.evidence_terms(extraction.unit_evidence, extraction.bit_of_unit, pilot, channels.pilot_slice)
-        decision = statistics.decide(bits[channels.pilot_slice], pilot, terms, false_alarm)
-        decoded_message, message_ok = payloads.read_message(key, extraction.scores, channels)
-        if message_ok:
-            # A message whose keyed tag checks is evidence of its own: by chance 2^-32.
-            decision = statistics.either(decision, 2.0 ** -payloads.TAG_BITS, false_alarm)
-        if message is not None:
-            message_verified, message_ok, note = _verify_message(key, message, decoded_message, message_ok,
-                                                                 extraction.scores, channels, false_alarm)
-            notes += [note] if note else []
+    timing.update({f"extract_{k}": v for k, v in extraction.timing.items()})
     scores = tamper.scores(extraction.vertex_deviation, extraction.tolerance)
     readable = extraction.readable
     # A non-blind scheme reads the welded original's vertices: give every file vertex its score.
@@ -725,6 +751,9 @@ def read_back(result, written, path, *, warn_only=False):
                       "a stronger --strength or fewer bits would survive attacks better", UserWarning, stacklevel=4)
 
 
+_NEARLY_FLAT = 1e-2  # thinnest / widest principal spread
+
+
 def _why_unreadable(result, path):
     vertices = result._original[0]
     distinct = len(np.unique(vertices, axis=0))
@@ -734,10 +763,15 @@ def _why_unreadable(result, path):
     if Path(path).suffix.lower() in FLOAT32_SUFFIXES:
         return "float32 rounding of the output erased it; write .ply or .obj (double precision)"
     centred = vertices - vertices.mean(axis=0)
-    thinnest = np.linalg.svd(centred[:: max(1, len(centred) // 100_000)], compute_uv=False)[-1]
-    if thinnest <= 1e-9 * bbox_diagonal(vertices) * np.sqrt(len(centred)):
+    spreads = np.linalg.svd(centred[:: max(1, len(centred) // 100_000)], compute_uv=False)
+    if spreads[-1] <= 1e-9 * bbox_diagonal(vertices) * np.sqrt(len(centred)):
         return ("the mesh is flat (all its vertices lie in one plane): the mark moves vertices along rays from the "
                 "centroid, within that plane, where no ray can read it")
+    if spreads[-1] < _NEARLY_FLAT * spreads[0]:
+        shape = "a thin rod" if spreads[1] < _NEARLY_FLAT * spreads[0] else "nearly flat"
+        return (f"the mesh is {shape} (its thinnest spread is {spreads[-1] / spreads[0]:.1e} of its widest): the "
+                "mark moves vertices along rays from the centroid, almost within the surface, where the rays read "
+                "it poorly")
     return "the mesh is too small or too degenerate for this payload; try fewer bits or a larger mesh"
 
 

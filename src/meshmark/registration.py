@@ -181,6 +181,11 @@ class Registration:
         Iterations of the final refinement (fine ICP plus exact finish).
     candidates_tried : int
         Number of coarse starts that were scored (1 when the identity check passed).
+    alternatives : tuple of Similarity
+        Other transforms that fit the suspect as well as `transform` because the original
+        maps onto itself under a rotation (a plate, a box, a part with a two-fold axis):
+        geometry cannot choose between them, so detection tries each (see
+        :func:`symmetric_alternatives`). Empty for an asymmetric original.
     """
 
     transform: Similarity
@@ -188,6 +193,7 @@ class Registration:
     overlap: float
     iterations: int
     candidates_tried: int
+    alternatives: tuple = ()
 
 
 def register(
@@ -199,6 +205,7 @@ def register(
     max_iterations=100,
     tolerance=1e-10,
     rng=None,
+    symmetric=True,
 ):
     """Find the similarity transform that maps a suspect mesh onto the original.
 
@@ -221,6 +228,9 @@ def register(
     rng : None, int or numpy.random.Generator, optional
         Randomness for surface sampling and subsampling. ``None`` uses a fixed seed,
         so results are reproducible.
+    symmetric : bool, optional
+        Also look for the other transforms a symmetry of the original allows
+        (:attr:`Registration.alternatives`).
 
     Returns
     -------
@@ -275,7 +285,99 @@ def register(
     trim = max(_TRIM_FACTOR * np.median(residual), target.floor)
     inside = residual <= trim
     rms = float(np.sqrt(np.mean(residual[inside] ** 2)) / target.diagonal)
-    return Registration(transform, rms, float(np.mean(inside)), iterations + extra, tried)
+    alternatives = symmetric_alternatives(target, fine, transform, rng) if symmetric else ()
+    return Registration(transform, rms, float(np.mean(inside)), iterations + extra, tried, alternatives)
+
+
+# --------------------------------------------------------------------------- symmetry
+
+# A pose whose trimmed residual is within this factor of the registered one fits as well.
+_SYMMETRY_FACTOR = 1.5
+# Turns about an axis of (nearly) equal spreads: every 360/n degrees for n up to this.
+_MAX_FOLD = 12
+_EQUAL_SPREAD = 1.05
+_SYMMETRY_PROBE = 1_000
+_MAX_ALTERNATIVES = 24
+_POSE_QUANTILE = 0.99
+
+
+def _self_maps(target):
+    """Candidate proper rotations about the original's surface centroid that may map it onto
+    itself: the 24 proper signed permutations of its principal axes and, about an axis whose
+    two other spreads are (nearly) equal, every turn by a multiple of 360/n degrees (n <= 12).
+    The identity is left out."""
+    values, axes = _principal_axes(target.moments[1])
+    proper = _MAP_DETS > 0
+    rotations = [axes @ m @ axes.T for m in _AXIS_MAPS[proper]]
+    for axis in range(3):
+        others = [values[i] for i in range(3) if i != axis]
+        if max(others) > _EQUAL_SPREAD * max(min(others), 1e-300):
+            continue
+        turns = {round(360.0 * j / n, 9) % 360.0 for n in range(3, _MAX_FOLD + 1) for j in range(1, n)}
+        for degrees in sorted(turns):
+            rotations.append(_rotations_from_vectors(np.radians(degrees) * axes[:, axis][None])[0])
+    rotations = np.array(rotations)
+    keep = np.abs(rotations - np.eye(3)).max(axis=(1, 2)) > 1e-9
+    return rotations[keep]
+
+
+def _pose_score(target, points, bound, scale):
+    """The 99th percentile of the points' distances to the nearest dense original point (each
+    at most `bound`), in the suspect's units (so that shrinking it cannot help): unlike a
+    trimmed point-to-plane residual it sees a plate's rim stick out when the plate is turned
+    in its own plane."""
+    distance = _query(target.dense.tree, points, distance_upper_bound=bound)[0]
+    return float(np.quantile(np.minimum(distance, bound), _POSE_QUANTILE)) / scale
+
+
+def _farthest_distance(target, points, bound):
+    """The largest distance of the points to the nearest dense original point (at most `bound`)."""
+    return float(np.minimum(_query(target.dense.tree, points, distance_upper_bound=bound)[0], bound).max())
+
+
+def symmetric_alternatives(target, fine, transform, rng):
+    """Transforms other than `transform` that fit the suspect points `fine` as well.
+
+    A rotation S about the original's centroid that maps the original onto itself gives a
+    second registration ``S o transform`` with the same residual: a square plate turned by
+    90 degrees, a part with a two-fold axis turned by 180. The watermark is not symmetric, so
+    only one of them reads it; geometry cannot tell which, and detection tries each. The
+    candidates (:func:`_self_maps`) are scored on suspect points by their untrimmed distance to
+    the original (:func:`_pose_score`); those within ``_SYMMETRY_FACTOR`` of the registered
+    score are refined (ICP with a strong point-to-point share, then the exact finish) and kept
+    when they still fit, distinct from each other and from `transform` by more than a degree.
+    At most ``_MAX_ALTERNATIVES`` (the best fits).
+    """
+    rotations = _self_maps(target)
+    if not len(rotations):
+        return ()
+    probe = fine[_subsample(len(fine), _SYMMETRY_PROBE, rng)]
+    registered = transform.apply(probe)
+    radius = float(np.sqrt(np.mean(np.sum((registered - registered.mean(axis=0)) ** 2, axis=1))))
+    bound = _SEARCH_BOUND * radius
+    limit = _SYMMETRY_FACTOR * _pose_score(target, registered, bound, transform.scale) + target.floor
+    centroid = target.moments[0]
+    moved = np.einsum("kij,nj->kni", rotations, registered - centroid) + centroid
+    distance = _query(target.dense.tree, moved.reshape(-1, 3), distance_upper_bound=bound)[0]
+    scores = np.quantile(np.minimum(distance, bound).reshape(len(rotations), -1), _POSE_QUANTILE, axis=1)
+    scores = scores / transform.scale
+    # The survivors of the cheap filter: the farthest of all the fine points must fit too (the
+    # corners of a square plate turned by 98 degrees are few but stick out).
+    farthest = _farthest_distance(target, transform.apply(fine), bound) / transform.scale
+    kept = [transform]
+    for k in np.argsort(scores):
+        if len(kept) > _MAX_ALTERNATIVES or scores[k] > limit:
+            break
+        turn = Similarity(rotations[k], 1.0, centroid - rotations[k] @ centroid)
+        turned = turn.after(transform)
+        if _farthest_distance(target, turned.apply(fine), bound) / turned.scale > _SYMMETRY_FACTOR * farthest + target.floor:
+            continue
+        # No ICP here: on a thin part a point-to-plane fit slides in the part's plane. A turn
+        # that maps the original's vertices onto its vertices snaps exactly (the exact finish).
+        candidate, _ = _exact_finish(target, fine, turned)
+        if all(candidate.after(other.inverse()).angle_degrees > 1.0 for other in kept):
+            kept.append(candidate)
+    return tuple(kept[1:])
 
 
 # --------------------------------------------------------------------------- input

@@ -22,7 +22,31 @@ def no_registration():
 
 def prepare_suspect(suspect_vertices, suspect_faces, original_vertices, original_faces, welded=None, *,
                     registration=True):
-    """The suspect in the welded original's frame and indexing.
+    """The suspect in the welded original's frame and indexing: the registered pose of
+    :func:`suspect_poses`, without the poses a symmetry of the original allows as well."""
+    return suspect_poses(suspect_vertices, suspect_faces, original_vertices, original_faces, welded,
+                         registration=registration, symmetric=False)[0]
+
+
+def _similarity_report(transform, reg):
+    return {
+        "rotation_degrees": float(transform.angle_degrees),
+        "scale": float(transform.scale),
+        "translation": [float(t) for t in transform.translation],
+        "rms": float(reg.rms),
+        "overlap": float(reg.overlap),
+    }
+
+
+def suspect_poses(suspect_vertices, suspect_faces, original_vertices, original_faces, welded=None, *,
+                  registration=True, symmetric=True):
+    """The suspect in the welded original's frame and indexing, in every pose that fits.
+
+    The first pose is the registration. When the original maps onto itself under a rotation
+    (a box, a plate, a part with a two-fold axis), the suspect fits equally well turned by it,
+    and geometry cannot tell which pose carries the mark: with ``symmetric`` those poses follow
+    (:func:`meshmark.registration.symmetric_alternatives`), each with ``symmetric_pose`` (its
+    number, from 1) in its report, for the detector to try them all.
 
     Parameters
     ----------
@@ -36,7 +60,8 @@ def prepare_suspect(suspect_vertices, suspect_faces, original_vertices, original
 
     Returns
     -------
-    (vertices, faces, registration report, share of the change the seamed fit took out or None)
+    list of (vertices, faces, registration report, share of the change the seamed fit took out
+    or None); for :func:`prepare_suspect`, the one tuple
     """
     welded = welded or Welded.of(original_vertices, original_faces)
     reference = (welded.vertices, welded.faces)
@@ -49,26 +74,26 @@ def prepare_suspect(suspect_vertices, suspect_faces, original_vertices, original
     if (len(suspect_vertices) == len(reference[0]) and np.shape(suspect_faces) == np.shape(reference[1])
             and np.array_equal(np.asarray(suspect_faces)[:, ::-1], reference[1])):
         suspect_faces = reference[1]
-    report = no_registration()
+    poses = [(suspect_vertices, suspect_faces, no_registration())]
     if registration:
-        reg = register(suspect_vertices, suspect_faces, *reference)
+        reg = register(suspect_vertices, suspect_faces, *reference, symmetric=symmetric)
         affine = fit_affine(suspect_vertices, suspect_faces, *reference, reg.transform)
         if affine.transform is None:
-            suspect_vertices = reg.transform.apply(suspect_vertices)
-            report = {
-                "rotation_degrees": float(reg.transform.angle_degrees),
-                "scale": float(reg.transform.scale),
-                "translation": [float(t) for t in reg.transform.translation],
-                "rms": float(reg.rms),
-                "overlap": float(reg.overlap),
-            }
+            poses = [(reg.transform.apply(suspect_vertices), suspect_faces, _similarity_report(reg.transform, reg))]
+            for number, transform in enumerate(reg.alternatives if symmetric else (), start=1):
+                poses.append((transform.apply(suspect_vertices), suspect_faces,
+                              {**_similarity_report(transform, reg), "symmetric_pose": number}))
         else:
             suspect_vertices = affine.transform.apply(suspect_vertices)
             if np.linalg.det(affine.transform.matrix) < 0 and suspect_faces is not reference[1]:
                 suspect_faces = np.asarray(suspect_faces)[:, ::-1]  # mirrored back: faces turn inside out
             report = {**affine.transform.report(), "rms": float(affine.affine_rms),
                       "similarity_rms": float(affine.similarity_rms), "overlap": float(reg.overlap)}
+            poses = [(suspect_vertices, suspect_faces, report)]
     if not seamed:
-        return suspect_vertices, suspect_faces, report, None
-    fit = cancel_smoothing(suspect_vertices, original_vertices, original_faces)
-    return welded.merge(fit.vertices), welded.faces, report, (fit.explained if fit.applied else None)
+        return [(vertices, faces, report, None) for vertices, faces, report in poses]
+    out = []
+    for vertices, faces, report in poses:
+        fit = cancel_smoothing(vertices, original_vertices, original_faces)
+        out.append((welded.merge(fit.vertices), welded.faces, report, fit.explained if fit.applied else None))
+    return out

@@ -154,6 +154,15 @@ class Scheme(abc.ABC):
         """
         return suspect_vertices, suspect_faces, no_registration(), None
 
+    def suspect_poses(self, suspect_vertices, suspect_faces, original_vertices, original_faces, welded, *,
+                      registration=True):
+        """Every pose of the suspect the detector should read: :meth:`prepare_suspect`'s, then
+        those a symmetry of the original allows as well (a non-blind scheme whose registration
+        finds them overrides this). The verdict is the best pose's, its p-value multiplied by
+        the number of poses read."""
+        return [self.prepare_suspect(suspect_vertices, suspect_faces, original_vertices, original_faces, welded,
+                                     registration=registration)]
+
     def assumed_params(self, original_vertices, original_faces, key, bits):
         """The parameters detection assumes when there is no record: the defaults, resolved
         for this original and payload ``bits`` as ``embed`` resolves them (a blind scheme, with

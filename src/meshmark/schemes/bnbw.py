@@ -24,7 +24,7 @@ from ..errors import ParameterError
 from ..layout import Layout, check_int
 from ..modulation import MODES, PAPER_ALPHA, filter_weights, pattern, slot_assignment
 from ..resample import DetectorOptions, readable_vertices, resample
-from ..suspect import prepare_suspect
+from ..suspect import prepare_suspect, suspect_poses
 from ..synthesis import displaced, norm_change
 from ..tamper import section_evidence, vertex_deviation
 from . import Capabilities, Embedding, Extraction, Scheme, register
@@ -100,6 +100,13 @@ class BNBWScheme(Scheme):
         (:func:`meshmark.suspect.prepare_suspect`)."""
         return prepare_suspect(suspect_vertices, suspect_faces, original_vertices, original_faces, welded,
                                registration=registration)
+
+    def suspect_poses(self, suspect_vertices, suspect_faces, original_vertices, original_faces, welded, *,
+                      registration=True):
+        """The registered suspect and its poses under the original's symmetries
+        (:func:`meshmark.suspect.suspect_poses`)."""
+        return suspect_poses(suspect_vertices, suspect_faces, original_vertices, original_faces, welded,
+                             registration=registration)
 
     def layout(self, vertices, faces, params):
         """The original's :class:`~meshmark.layout.Layout` for these parameters."""
