@@ -105,6 +105,37 @@ def measure(name, make, trial, folder):
     return row
 
 
+SYMMETRIC = ["box 1 x 0.6 x 0.3", "plate 10 %", "curved sheet"]
+
+
+def null_trials(keys, trial):
+    """Unmarked symmetric parts, moved and re-ordered, detected with ``keys`` keys (each with
+    its own record from embedding): every detection at 1e-6 is a false alarm. Returns rows of
+    (part, trials, false alarms, smallest p-value, poses read per trial)."""
+    out = []
+    for name in SYMMETRIC:
+        vertices, faces = PARTS[name]()
+        suspect = attacks.apply("similarity+reorder", vertices, faces, seed=1000 + trial)
+        alarms, smallest, poses = 0, 1.0, []
+        for k in range(keys):
+            key = f"null key {trial} {k}"
+            record = api.embed((vertices, faces), key, measure=False).record
+            detection = api.detect(suspect, (vertices, faces), key, record=record)
+            alarms += bool(detection.detected)
+            smallest = min(smallest, detection.p_false_positive)
+            poses.append(detection.registration.get("symmetric_poses", 1))
+        out.append((name, keys, alarms, smallest, sorted(set(poses))))
+    return out
+
+
+def _short(saved):
+    """'written', or 'refused: ' and the reason's first clause ('the mesh is nearly flat (...)')."""
+    if not saved.startswith("refused"):
+        return saved
+    reason = saved.split("): ", 1)[-1]
+    return "refused: " + reason.split(": ", 1)[0].split("; ", 1)[0]
+
+
 def table(rows):
     """One line per part: over its trials, detected / trials and the mean BER per attack."""
     head = ["part", "vertices", "save", "MRMS"] + ATTACKS
@@ -114,7 +145,7 @@ def table(rows):
         if not trials:
             continue
         first = trials[0]
-        saved = sorted({row["saved"] for row in trials})
+        saved = sorted({_short(row["saved"]) for row in trials})
         mrms = [row["mrms"] for row in trials if row.get("mrms") is not None]
         cells = [part, f"{first['vertices']:,}", " / ".join(saved), f"{np.mean(mrms):.1e}" if mrms else ""]
         for spec in ATTACKS:
@@ -132,6 +163,8 @@ def table(rows):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=3)
+    parser.add_argument("--null-keys", type=int, default=0,
+                        help="also detect unmarked symmetric parts with this many keys each (false alarms)")
     args = parser.parse_args()
     started = time.perf_counter()
     rows = []
@@ -142,6 +175,11 @@ def main():
                 print(rows[-1], flush=True)
     print(f"\n{args.trials} trial(s); machine load {os.getloadavg()[0]:.1f}")
     print(table(rows))
+    if args.null_keys:
+        print("\n| unmarked part, moved and re-ordered | detections | false alarms at 1e-6 | smallest p | poses read |")
+        print("|---|---:|---:|---:|---|")
+        for name, keys, alarms, smallest, poses in null_trials(args.null_keys, 0):
+            print(f"| {name} | {keys} | {alarms} | {smallest:.2e} | {poses} |")
     print(f"\n({time.perf_counter() - started:.0f} s)")
 
 
