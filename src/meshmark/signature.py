@@ -78,9 +78,16 @@ ENCODING_SCALE = 255.0
 # Triangles split into at most this many pieces per edge (a huge CAD face is then still
 # spread over many voxels, not lumped at its centroid).
 _MAX_SPLIT = 64
-# Query distances are computed over this many originals at a time (fits in a CPU cache level
-# with the default signature; larger chunks were slower).
-_CHUNK = 2000
+# Query distances are computed over blocks of about this many stored bytes (about 1.6 MB as
+# float32, which stays in a CPU cache level: against 10^5 originals blocks of 100 originals
+# were 3-4 times faster than blocks of 2,000).
+_CHUNK_BYTES = 400_000
+
+
+def _chunk(stored):
+    """Originals per block of :data:`_CHUNK_BYTES`."""
+    per = int(np.prod(np.shape(stored)[1:], dtype=np.int64)) or 1
+    return max(1, _CHUNK_BYTES // per)
 
 
 @dataclass(frozen=True)
@@ -421,9 +428,10 @@ def decode(stored):
 def squared_norms(stored):
     """Squared lengths of every stored descriptor, ``(n, parts)`` float32, for the fast query."""
     out = np.empty(stored.shape[:2], dtype=np.float32)
-    for start in range(0, len(stored), _CHUNK):
-        block = decode(stored[start:start + _CHUNK])
-        out[start:start + _CHUNK] = np.einsum("npd,npd->np", block, block)
+    chunk = _chunk(stored)
+    for start in range(0, len(stored), chunk):
+        block = decode(stored[start:start + chunk])
+        out[start:start + chunk] = np.einsum("npd,npd->np", block, block)
     return out
 
 
@@ -449,13 +457,15 @@ def nearest_part_distances(query, stored, norms=None):
         norms = squared_norms(stored)
     query = np.asarray(query, dtype=np.float32)
     length = float(query @ query)
+    scaled = query * np.float32(-2 / ENCODING_SCALE)  # decode folded into the query: one pass less
     out = np.empty(len(stored), dtype=np.float32)
     parts, size = stored.shape[1:]
-    for start in range(0, len(stored), _CHUNK):
-        block = decode(stored[start:start + _CHUNK]).reshape(-1, size)
-        squared = norms[start:start + _CHUNK].reshape(-1) - 2 * (block @ query) + length
-        out[start:start + _CHUNK] = squared.reshape(-1, parts).min(axis=1)
-    return np.sqrt(np.maximum(out, 0))
+    chunk = _chunk(stored)
+    for start in range(0, len(stored), chunk):
+        squared = stored[start:start + chunk].reshape(-1, size).astype(np.float32) @ scaled
+        squared += norms[start:start + chunk].reshape(-1)
+        out[start:start + chunk] = squared.reshape(-1, parts).min(axis=1)
+    return np.sqrt(np.maximum(out + np.float32(length), 0))
 
 
 def _neighbourhoods(spec):
