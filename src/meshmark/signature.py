@@ -485,7 +485,11 @@ def _neighbourhoods(spec):
                 rows = [1 + d * shares + order[k] for d in triangle]
                 rows += [1 + d * shares + order[k + 1] for d in triangle] if k + 1 < shares else [0]
                 sets.append(rows)
-    _NEIGHBOURHOODS[spec] = sets = [np.array(rows, dtype=np.int64) for rows in sets]
+    # One array, every set padded to the longest by repeating its first part (which leaves its
+    # hull as it is).
+    width = max((len(rows) for rows in sets), default=0)
+    sets = np.array([rows + rows[:1] * (width - len(rows)) for rows in sets], dtype=np.int64).reshape(-1, width)
+    _NEIGHBOURHOODS[spec] = sets
     return sets
 
 
@@ -499,20 +503,28 @@ def refined_distance(query, stored, spec):
     A cut whose direction or share lies between the stored ones gives a descriptor between
     theirs; the hull of the six nearest stored parts (three directions, two shares) holds an
     approximation of it. Non-negative least squares with weights summing to one find the
-    nearest hull point. About 3 ms per original with the defaults, so it re-ranks the best
-    candidates of :func:`nearest_part_distances`, not the whole catalogue.
+    nearest hull point. Hulls are visited nearest bounding ball first, and the search stops at
+    the first whose ball is farther than the best distance found (no nearer point can be in it),
+    so the result is that of visiting every hull; a few milliseconds per original, so it
+    re-ranks the best candidates of :func:`nearest_part_distances`, not the whole catalogue.
     """
     parts = decode(stored).astype(float)
     query = np.asarray(query, dtype=float)
     best = float(np.sqrt(((parts - query) ** 2).sum(axis=1)).min())
     sets = _neighbourhoods(spec)
-    if not sets:
+    if not len(sets):
         return best
+    members = parts[sets]  # (sets, rows, size)
+    centres = members.mean(axis=1)
+    radii = np.sqrt(((members - centres[:, None, :]) ** 2).sum(axis=2)).max(axis=1)
+    lower = np.sqrt(((centres - query) ** 2).sum(axis=1)) - radii
     # Rows of the least-squares system: the descriptor, then a heavy row for sum(weights) = 1.
     heavy = 100.0
     target = np.concatenate([query, [heavy]])
-    for rows in sets:
-        basis = np.vstack([parts[rows].T, np.full(len(rows), heavy)])
+    for k in np.argsort(lower, kind="stable"):
+        if lower[k] >= best:
+            break
+        basis = np.vstack([members[k].T, np.full(members.shape[1], heavy)])
         weights, _ = nnls(basis, target)
-        best = min(best, float(np.linalg.norm(parts[rows].T @ weights - query)))
+        best = min(best, float(np.linalg.norm(members[k].T @ weights - query)))
     return best
