@@ -38,6 +38,7 @@ True
 """
 from __future__ import annotations
 
+import weakref
 from functools import cached_property
 
 import numpy as np
@@ -58,6 +59,9 @@ __all__ = [
 
 MIN_ORDER = 2
 MAX_ORDER = 12
+# Rows (or windows, or columns) per block of the operator builds: the temporaries of a block
+# stay in cache, and every result is computed the same way whatever the block size.
+BLOCK = 16384
 
 
 def min_length(order=4, levels=3):
@@ -198,6 +202,7 @@ class _Level:
         local = np.arange(len(sequence)) - _starts(n_detail)[sequence]
         self.window = _starts(n_fine)[sequence] + 2 * local
         self.remaining = n_detail[sequence] - 1 - local  # later windows of the same sequence
+        self.single = len(n_fine) == 1  # windows 0, 2, 4, ...: strided slices, no index arrays
         # A window in the middle of the longest sequence shows the typical index pattern.
         longest = int(np.argmax(n_detail))
         self.typical = int(_starts(n_detail)[longest] + n_detail[longest] // 2)
@@ -242,28 +247,43 @@ class _Level:
         return q
 
     def p_times(self, coarse):
-        out = np.zeros(self.n_fine)
-        for c in range(self.order):
-            out += self.p_entries[c] * coarse[self.p_first + c]
+        out = np.empty(self.n_fine)
+        for b0 in range(0, self.n_fine, BLOCK):
+            b1 = min(b0 + BLOCK, self.n_fine)
+            first = self.p_first[b0:b1]
+            block = np.zeros(b1 - b0)
+            for c in range(self.order):
+                block += self.p_entries[c, b0:b1] * coarse[first + c]
+            out[b0:b1] = block
         return out
 
     def p_transpose_times(self, fine):
         # Coarse column p_first + c collects entry c of each row: a weighted histogram.
         out = np.zeros(self.n_coarse)
-        for c in range(self.order):
-            out += np.bincount(self.p_first + c, weights=self.p_entries[c] * fine, minlength=self.n_coarse)
+        for j0, j1, rows in _column_blocks(self.p_first, self.n_coarse, self.order):
+            for c, (r0, r1) in enumerate(rows):
+                out[j0:j1] += np.bincount(
+                    self.p_first[r0:r1] + (c - j0), weights=self.p_entries[c, r0:r1] * fine[r0:r1],
+                    minlength=j1 - j0,
+                )
         return out
+
+    def _rows(self, a):
+        """Fine rows ``window + a``: a strided slice for one sequence, else an index array."""
+        if self.single:
+            return slice(a, a + 2 * self.n_detail - 1, 2)
+        return self.window + a
 
     def q_times(self, detail):
         out = np.zeros(self.n_fine)
         for a in range(self.order + 1):
-            out[self.window + a] += self.q_entries[a] * detail
+            out[self._rows(a)] += self.q_entries[a] * detail
         return out
 
     def q_transpose_times(self, fine):
         out = np.zeros(self.n_detail)
         for a in range(self.order + 1):
-            out += self.q_entries[a] * fine[self.window + a]
+            out += self.q_entries[a] * fine[self._rows(a)]
         return out
 
     def coarse(self, fine):
@@ -287,53 +307,88 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
 
     Row ``i`` holds the discrete B-splines of the coarse knots at the fine knots
     ``fine[i + 1 .. i + order - 1]`` (a product of ``order - 1`` small recurrence matrices),
-    computed for all rows of all packed sequences at once. Returns
-    ``(entries (order, n_fine), first column (n_fine,))`` in packed numbering.
+    computed for all rows of all packed sequences at once, ``BLOCK`` rows at a time so that the
+    temporaries stay in cache (every row is computed on its own, so the blocks change no bit).
+    Returns ``(entries (order, n_fine), first column (n_fine,))`` in packed numbering.
     """
     degree = order - 1
-    sequence = np.repeat(np.arange(len(n_fine)), n_fine)
-    rows = np.arange(len(sequence))
-    local = rows - _starts(n_fine)[sequence]
-    # mu[i]: the coarse knot interval holding fine[i]. Coarsening keeps the odd-numbered interior
-    # knots, so it is known in closed form (no search).
-    mu = np.clip(degree + np.maximum(local - order + 1, 0) // 2, degree, n_coarse[sequence] - 1)
+    n = int(n_fine.sum())
+    fine_starts, coarse_starts = _starts(n_fine), _starts(n_coarse)
     # Sequence s's knots follow the order + n knots of each sequence before it.
-    coarse_knot = mu + (_starts(n_coarse) + order * np.arange(len(n_coarse)))[sequence]
-    fine_knot = rows + order * sequence
-    # Coarse knots around each row's interval, gathered once: nearby[j] = coarse[mu + j - degree + 1].
-    nearby = [coarse[coarse_knot + j] for j in range(1 - degree, degree + 1)]
-    alpha = [np.ones(len(rows))]
-    for r in range(1, degree + 1):
-        x = fine[fine_knot + r]
-        grown = [None] * (r + 1)
-        for position, rho in enumerate(range(1 - r, 1)):
-            left = nearby[rho + degree - 1]
-            weight = (x - left) / (nearby[rho + r + degree - 1] - left)
-            share = alpha[position] * weight
-            grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
-            grown[position + 1] = share
-        alpha = grown
-    return np.stack(alpha), mu - degree + _starts(n_coarse)[sequence]
+    coarse_base = coarse_starts + order * np.arange(len(n_coarse))
+    ends = np.cumsum(n_fine)
+    entries = np.empty((order, n))
+    first = np.empty(n, dtype=np.int64)
+    for b0 in range(0, n, BLOCK):
+        b1 = min(b0 + BLOCK, n)
+        rows = np.arange(b0, b1)
+        sequence = np.searchsorted(ends, rows, side="right") if len(ends) > 1 else np.zeros(b1 - b0, np.int64)
+        local = rows - fine_starts[sequence]
+        # mu[i]: the coarse knot interval holding fine[i]. Coarsening keeps the odd-numbered
+        # interior knots, so it is known in closed form (no search).
+        mu = np.clip(degree + np.maximum(local - order + 1, 0) // 2, degree, n_coarse[sequence] - 1)
+        coarse_knot = mu + coarse_base[sequence]
+        fine_knot = rows + order * sequence
+        # Coarse knots around each row's interval, gathered once: nearby[j] = coarse[mu + j - degree + 1].
+        nearby = [coarse[coarse_knot + j] for j in range(1 - degree, degree + 1)]
+        alpha = [np.ones(b1 - b0)]
+        for r in range(1, degree + 1):
+            x = fine[fine_knot + r]
+            grown = [None] * (r + 1)
+            for position, rho in enumerate(range(1 - r, 1)):
+                left = nearby[rho + degree - 1]
+                weight = (x - left) / (nearby[rho + r + degree - 1] - left)
+                share = alpha[position] * weight
+                grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
+                grown[position + 1] = share
+            alpha = grown
+        for c in range(order):
+            entries[c, b0:b1] = alpha[c]
+        first[b0:b1] = mu - degree + coarse_starts[sequence]
+    return entries, first
 
 
 def _detail_columns(p_entries, p_first, window, typical_window, order):
     """Columns of Q: for each window of ``order + 1`` fine rows starting at ``window[j]``, the
     unit null vector of that window of ``P.T`` (``order`` coarse columns by ``order + 1`` rows),
-    oriented with a positive last entry. Returns ``(order + 1, n_detail)``."""
+    oriented with a positive last entry. Returns ``(order + 1, n_detail)``, computed ``BLOCK``
+    windows at a time (each window on its own, so the blocks change no bit)."""
     k = order
     m = len(window)
-    # Oslo rows may start with exact zeros, so a window begins at its first row's first non-zero.
-    start = p_first[window] + np.argmax(np.take(p_entries, window, axis=1) != 0, axis=0)
     # Row window + a holds window column c in its entry c - offset[a, j]. The offsets follow
     # the index pattern of the knots, the same for every window away from the ends, so the
     # typical windows are read straight from the rows and only the few others are gathered.
-    offset = np.stack([p_first[window + a] for a in range(k + 1)]) - start
-    typical = offset[:, typical_window]
+    t = window[typical_window]
+    t_start = p_first[t] + int(np.argmax(p_entries[:, t] != 0))
+    typical = np.array([p_first[t + a] for a in range(k + 1)]) - t_start
+    out = np.empty((k + 1, m))
+    for j0 in range(0, m, BLOCK):
+        j1 = min(j0 + BLOCK, m)
+        _null_vectors(p_entries, p_first, window[j0:j1], typical, k, out[:, j0:j1])
+    return out
+
+
+def _null_vectors(p_entries, p_first, window, typical, order, out):
+    """:func:`_detail_columns` of some windows, written to ``out`` (order + 1, len(window))."""
+    k = order
+    m = len(window)
+    # Windows of one sequence start every other row: their rows are strided slices (views).
+    w0 = int(window[0])
+    strided = int(window[-1]) - w0 == 2 * (m - 1)
+
+    def rows(a):
+        return slice(w0 + a, w0 + a + 2 * m - 1, 2) if strided else window + a
+
+    # Oslo rows may start with exact zeros, so a window begins at its first row's first non-zero.
+    start = p_first[rows(0)] + np.argmax(p_entries[:, rows(0)] != 0, axis=0)
+    offset = np.stack([p_first[rows(a)] for a in range(k + 1)]) - start
     odd = np.flatnonzero(np.any(offset != typical[:, None], axis=0))
     # system[c][a][j] = P[window_j + a, start_j + c]: per window, k equations in k + 1 unknowns.
     system = [[None] * (k + 1) for _ in range(k)]
     for a in range(k + 1):
-        entries = np.take(p_entries, window + a, axis=1)  # a fresh array: its rows become system rows
+        entries = p_entries[:, rows(a)]
+        if strided and odd.size:
+            entries = entries.copy()  # the odd windows' entries are written into its rows
         shift = np.arange(k)[:, None] - offset[a, odd]
         picked = np.take_along_axis(entries[:, odd], np.clip(shift, 0, k - 1), axis=0)
         picked[(shift < 0) | (shift >= k)] = 0.0
@@ -342,42 +397,70 @@ def _detail_columns(p_entries, p_first, window, typical_window, order):
             system[c][a] = entries[entry] if 0 <= entry < k else np.zeros(m)
         for c in range(k):
             system[c][a][odd] = picked[c]
-    # Gaussian elimination with partial pivoting, all windows at once.
+    # Gaussian elimination with partial pivoting, all windows at once. Entries that are exactly
+    # zero in every window of the block (a window's rows touch only some of its columns) are
+    # tracked and their terms skipped: x - f * 0 and x + 0 * y are x, bit for bit.
+    zero = [[not (row[0] or row.any()) for row in equation] for equation in system]
     for c in range(k):
         for r in range(c + 1, k):
+            if zero[r][c]:
+                continue  # |0| > |pivot| never holds
             swap = np.abs(system[r][c]) > np.abs(system[c][c])
             if swap.any():
                 for a in range(c, k + 1):
+                    if zero[c][a] and zero[r][a]:
+                        continue
                     upper, lower = system[c][a], system[r][a]
                     system[c][a] = np.where(swap, lower, upper)
                     system[r][a] = np.where(swap, upper, lower)
+                    zero[c][a] = zero[r][a] = False
         for r in range(c + 1, k):
+            if zero[r][c]:
+                continue  # a zero factor changes nothing
             factor = system[r][c] / system[c][c]
             for a in range(c + 1, k + 1):
-                system[r][a] = system[r][a] - factor * system[c][a]
+                if not zero[c][a]:
+                    system[r][a] = system[r][a] - factor * system[c][a]
+                    zero[r][a] = False
     null = [None] * (k + 1)
     null[k] = np.ones(m)
     for c in range(k - 1, -1, -1):
-        total = sum(system[c][a] * null[a] for a in range(c + 1, k + 1))
+        total = sum(system[c][a] * null[a] for a in range(c + 1, k + 1) if not zero[c][a])
         null[c] = -total / system[c][c]
     # Row by row, so that a window's norm does not depend on how many windows are batched
     # (einsum sums a single column in another order).
     squares = null[0] * null[0]
     for a in range(1, k + 1):
         squares = squares + null[a] * null[a]
-    return np.stack(null) / np.sqrt(squares)
+    root = np.sqrt(squares)
+    for a in range(k + 1):
+        np.divide(null[a], root, out=out[a])
 
 
 def _banded_gram_p(p_entries, p_first, n_coarse, order):
-    """Lower banded form of P.T P (bandwidth order - 1)."""
+    """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
     k = order
     bands = np.zeros((k, n_coarse))
-    for d in range(k):
-        for c in range(k - d):
-            bands[d] += np.bincount(
-                p_first + c, weights=p_entries[c] * p_entries[c + d], minlength=n_coarse
-            )
+    for j0, j1, rows in _column_blocks(p_first, n_coarse, k):
+        for c, (r0, r1) in enumerate(rows):
+            index = p_first[r0:r1] + (c - j0)
+            for d in range(k - c):
+                bands[d, j0:j1] += np.bincount(
+                    index, weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1], minlength=j1 - j0
+                )
     return bands
+
+
+def _column_blocks(p_first, n_coarse, order):
+    """Blocks ``j0, j1`` of coarse columns, each with the rows ``(r0, r1)`` whose entry ``c``
+    falls in the block, for ``c = 0 .. order - 1``. ``p_first`` never decreases, so those rows
+    are contiguous, and each column collects its rows' terms in the same order as over the
+    whole matrix at once."""
+    edges = np.arange(0, n_coarse + BLOCK, BLOCK).clip(max=n_coarse)
+    # bounds[c, b]: first row whose entry c lands at or after column edges[b].
+    bounds = np.searchsorted(p_first, edges[None, :] - np.arange(order)[:, None]).tolist()
+    for b in range(len(edges) - 1):
+        yield int(edges[b]), int(edges[b + 1]), [(bounds[c][b], bounds[c][b + 1]) for c in range(order)]
 
 
 def _banded_gram_q(q_entries, remaining, order):
@@ -657,10 +740,31 @@ def synthesize(coeffs, knots, order=4):
     return _as_basis(knots, order, len(coeffs) - 1).synthesize(coeffs)
 
 
+# The operators last built from a knot array by analyze or synthesize, kept while that array
+# lives: analysing and then synthesising on the same knots builds them once.
+_recent = None
+
+
 def _as_basis(knots, order, levels):
+    global _recent
     if isinstance(knots, Basis):
         return knots
-    return Basis(knots, order, levels)
+    recent = _recent
+    if recent is not None:
+        owner, copy, built_order, built = recent
+        if (owner() is knots and built_order == order and built.levels == levels
+                and np.array_equal(copy, knots)):  # not changed in place since
+            return built
+    built = Basis(knots, order, levels)
+    if isinstance(knots, np.ndarray):
+        def forget(_, entry=None):
+            global _recent
+            if _recent is not None and _recent[0] is reference:
+                _recent = None
+
+        reference = weakref.ref(knots, forget)
+        _recent = (reference, built.knots[0].copy(), order, built)
+    return built
 
 
 def _check_order(order):
