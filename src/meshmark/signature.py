@@ -55,6 +55,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.optimize import nnls
+from scipy.sparse import csr_matrix
 from scipy.spatial import ConvexHull
 
 from .errors import ParameterError
@@ -332,10 +333,10 @@ def _sh_energies(offsets, weights, labels, count, spec):
     cell = labels * shells + np.searchsorted(edges, radius, side="right")
     cells = count * shells
     energy = np.zeros((cells, degrees))
-
-    def add(degree, weight, real, imag):
-        energy[:, degree] += weight * (np.bincount(cell, weights * real, cells) ** 2
-                                       + np.bincount(cell, weights * imag, cells) ** 2)
+    # The weighted sum over the points of each (group, shell) cell, as one sparse product for
+    # all the harmonics of one order m (faster than a bincount per harmonic).
+    summing = csr_matrix((weights, (cell, np.arange(len(cell)))), shape=(cells, len(cell)))
+    columns = np.empty((len(x), 2 * degrees))
 
     pr = np.full(len(x), 1 / np.sqrt(4 * np.pi))
     pi = np.zeros(len(x))
@@ -344,16 +345,19 @@ def _sh_energies(offsets, weights, labels, count, spec):
             factor = -np.sqrt((2 * m + 1) / (2 * m))
             pr, pi = factor * (zr * pr - zi * pi), factor * (zr * pi + zi * pr)
         weight = 1.0 if m == 0 else 2.0  # m and -m have equal magnitudes
-        add(m, weight, pr, pi)
+        k = degrees - m  # degrees m .. degrees-1: real parts in columns 0..k-1, imaginary k..2k-1
+        columns[:, 0], columns[:, k] = pr, pi
         if m + 1 < degrees:
             scale = np.sqrt(2 * m + 3) * x
             r1, i1, r2, i2 = scale * pr, scale * pi, pr, pi
-            add(m + 1, weight, r1, i1)
+            columns[:, 1], columns[:, k + 1] = r1, i1
             for degree in range(m + 2, degrees):
                 a = np.sqrt((4 * degree * degree - 1) / (degree * degree - m * m))
                 b = np.sqrt(((degree - 1) ** 2 - m * m) / (4 * (degree - 1) ** 2 - 1))
                 r1, i1, r2, i2 = a * (x * r1 - b * r2), a * (x * i1 - b * i2), r1, i1
-                add(degree, weight, r1, i1)
+                columns[:, degree - m], columns[:, k + degree - m] = r1, i1
+        sums = summing @ columns[:, :2 * k]
+        energy[:, m:] += weight * (sums[:, :k] ** 2 + sums[:, k:] ** 2)
     out = np.sqrt(energy).reshape(count, shells * degrees)
     return out / np.maximum(out.sum(axis=1, keepdims=True), 1e-300)
 
