@@ -273,3 +273,17 @@ def test_results_come_back_in_input_order_whatever_order_jobs_finish():
 def test_an_unknown_backend_is_a_catalogue_error_that_lists_the_known_ones():
     with pytest.raises(batch.CatalogueError, match=r"unknown backend 'slurm'; known backends: .*dask.*processes.*serial"):
         batch.make_executor("slurm")
+
+
+def test_pool_workers_get_a_share_of_the_cores_for_their_own_threads(monkeypatch):
+    """BLAS, OpenMP and the KD-tree queries (MESHMARK_THREADS) of each worker are limited, so
+    that workers on every core do not each start a thread per core; the caller's environment is
+    given back afterwards."""
+    for name in batch.THREAD_LIMIT_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    with batch.make_executor("processes", workers=2) as executor:
+        report = batch.run(os.getenv, list(batch.THREAD_LIMIT_VARIABLES), KEY, executor)
+    values = list(report.results)
+    assert len(values) == len(batch.THREAD_LIMIT_VARIABLES) and not report.failures
+    assert all(isinstance(v, str) and 1 <= int(v) <= batch.available_cores() for v in values), values
+    assert all(name not in os.environ for name in batch.THREAD_LIMIT_VARIABLES)

@@ -49,7 +49,8 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import api, io
+from . import io
+from ._threads import VARIABLE as POOL_THREADS_VARIABLE
 from .errors import MeshFileError, MeshmarkError, ParameterError
 from .io.atomic import check_target
 from .keys import as_key
@@ -88,7 +89,13 @@ CLUSTER_INSTALL_HINT = "pip install 'meshmark[cluster]'"
 # How pool workers start: see ProcessExecutor.
 DEFAULT_START_METHOD = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
 THREAD_LIMIT_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                          "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+                          "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS",
+                          POOL_THREADS_VARIABLE)
+# What every job imports, imported once by the forkserver that the pool's workers are forked
+# from, so that no worker imports anything (a missing optional one is skipped).
+WORKER_PRELOAD = ("meshmark.api", "meshmark.schemes.bnbw", "meshmark.schemes.cho2007", "meshmark.layout",
+                  "meshmark.modulation", "meshmark.synthesis", "meshmark.resample", "meshmark.rays",
+                  "meshmark.bnbw", "trimesh", "embreex")
 
 
 class CatalogueError(MeshmarkError):
@@ -417,6 +424,8 @@ def embed_file(job: EmbedJob, key) -> dict | Failure:
                 if not job.resume:
                     raise
                 return _completed(job, key)
+        from . import api
+
         mesh = io.load_mesh(job.source)
         result = api.embed(mesh, key, **job.settings)
         written = result.save(job.output, force=job.force, allow_float32=job.allow_float32)
@@ -474,6 +483,8 @@ def detect_file(job: DetectJob, key) -> dict | Failure:
     suspect, original, record and tamper map paths; or a :class:`Failure`."""
 
     def work():
+        from . import api
+
         for path in (job.tamper_map, job.report):
             if path is not None:
                 check_target(path, force=job.force)
@@ -746,13 +757,17 @@ class SerialExecutor(Executor):
 class ProcessExecutor(Executor):
     """A local pool of worker processes, ``workers`` of them (default: every available core).
 
-    Each worker gets ``cores // workers`` threads for BLAS and OpenMP: the variables in
-    ``THREAD_LIMIT_VARIABLES`` are set for the pool's lifetime (unless already set), because
-    those libraries read them once, when numpy is imported. Workers are forked from a
-    ``forkserver`` that imported meshmark once (``spawn`` where there is none, e.g. Windows):
-    never from the caller itself, whose live threads (tqdm's monitor, BLAS pools, embree) can
-    leave a forked child hanging on a lock. A forkserver already started by other code keeps
-    the environment it started with.
+    Workers start once and stay for the whole batch, each job a function call in one of them.
+    Each worker gets ``cores // workers`` threads for BLAS, OpenMP and meshmark's own KD-tree
+    queries: the variables in ``THREAD_LIMIT_VARIABLES`` are set from the executor's creation to
+    its ``close()`` (unless already set), because those libraries read them once, when they load
+    (``MESHMARK_THREADS``, :mod:`meshmark._threads`, is read at each query). Workers are forked
+    from a ``forkserver`` that imported meshmark and everything a job needs (``WORKER_PRELOAD``)
+    once, and that starts when the executor is made, so that its imports overlap the caller's
+    planning (``spawn`` where there is no forkserver, e.g. Windows); never from the caller
+    itself, whose live threads (tqdm's monitor, BLAS pools, embree) can leave a forked child
+    hanging on a lock. A forkserver already started by other code keeps the environment it
+    started with.
     """
 
     def __init__(self, workers=None, start_method=None):
@@ -762,25 +777,34 @@ class ProcessExecutor(Executor):
         self.start_method = start_method or DEFAULT_START_METHOD
         self._pool = None
         self._saved_environment = None
+        self._limit_threads()
+        if self.start_method == "forkserver":
+            from multiprocessing import forkserver
+
+            self._context()
+            forkserver.ensure_running()  # starts the server's imports without waiting for them
+
+    def _limit_threads(self):
+        if self._saved_environment is None:  # a pool restarted after a worker died keeps the first's
+            self._saved_environment = {name: os.environ.get(name) for name in THREAD_LIMIT_VARIABLES}
+            threads = str(max(1, available_cores() // self.workers))
+            for name in THREAD_LIMIT_VARIABLES:
+                os.environ.setdefault(name, threads)
 
     def _start(self, jobs):
         if self._pool is not None:
             return
         from concurrent.futures import ProcessPoolExecutor
 
+        self._limit_threads()
         self.workers = min(self.workers, max(jobs, 1))  # no idle processes for a small batch
-        threads = str(max(1, available_cores() // self.workers))
-        if self._saved_environment is None:  # a pool restarted after a worker died keeps the first's
-            self._saved_environment = {name: os.environ.get(name) for name in THREAD_LIMIT_VARIABLES}
-        for name in THREAD_LIMIT_VARIABLES:
-            os.environ.setdefault(name, threads)
         self._pool = ProcessPoolExecutor(self.workers, mp_context=self._context())
 
     def _context(self):
         context = multiprocessing.get_context(self.start_method)
         if self.start_method == "forkserver":
             # The server imports meshmark once; each worker is a fork of it, not a fresh import.
-            context.set_forkserver_preload([__name__])
+            context.set_forkserver_preload([__name__, *WORKER_PRELOAD])
         return context
 
     def run(self, function, jobs, *shared):

@@ -33,6 +33,7 @@ from scipy.spatial import cKDTree
 
 from .errors import ParameterError
 from .geometry import bbox_diagonal, corners, cross, length, unit_normals, vertex_normals
+from ._threads import pool_threads
 
 # Sizes of the point sets used by the stages; chosen so that 2-million-vertex meshes
 # register in seconds while the fine stage still averages over many points.
@@ -318,7 +319,7 @@ def _as_faces(name, values, vertex_count, required):
 
 def _query(tree, points, **options):
     """Nearest-neighbour query; threads only pay off for large batches."""
-    return tree.query(points, workers=-1 if len(points) > 5_000 else 1, **options)
+    return tree.query(points, workers=pool_threads() if len(points) > 5_000 else 1, **options)
 
 
 def _subsample(count, limit, rng):

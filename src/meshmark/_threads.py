@@ -1,0 +1,24 @@
+"""Threads this process's own thread pools may use (scipy's KD-tree queries).
+
+A catalogue's process pool (:class:`meshmark.batch.ProcessExecutor`) runs one job per core, so
+its workers must not each start a thread per core as well: it sets ``MESHMARK_THREADS`` (cores
+divided by workers) for them, as it sets ``OMP_NUM_THREADS`` and the like for BLAS and OpenMP.
+"""
+import os
+
+VARIABLE = "MESHMARK_THREADS"
+
+
+def pool_threads() -> int:
+    """``MESHMARK_THREADS`` when it is a positive integer, else -1 (every core, scipy's convention).
+
+    >>> os.environ[VARIABLE] = "1"; pool_threads()
+    1
+    >>> del os.environ[VARIABLE]; pool_threads()
+    -1
+    """
+    try:
+        threads = int(os.environ.get(VARIABLE, ""))
+    except ValueError:
+        return -1
+    return threads if threads >= 1 else -1
