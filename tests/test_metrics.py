@@ -183,3 +183,67 @@ def test_one_huge_polygon_is_not_measured_instead_of_exhausting_memory():
 
     ordinary_v, ordinary_f = demo_mesh(subdivisions=4)
     assert grid_entries(ordinary_v, ordinary_f) < 6 * len(ordinary_f)  # ordinary meshes: 2 to 6 per face
+
+
+def _used(vertices, faces):
+    """The mesh without vertices no face uses (MeshLab would sample those as points too)."""
+    used = np.unique(faces)
+    index = np.full(len(vertices), -1)
+    index[used] = np.arange(len(used))
+    return vertices[used], index[faces]
+
+
+def _meshlab_dense(va, fa, vb, fb, samples=1_000_000):
+    """MRMS and Hausdorff from MeshLab's own sampling (get_hausdorff_distance): the RMS over
+    `samples` area-uniform points of each surface, the maximum over those and every vertex."""
+    import pymeshlab
+
+    (va, fa), (vb, fb) = _used(va, fa), _used(vb, fb)
+    meshset = pymeshlab.MeshSet()
+    meshset.add_mesh(pymeshlab.Mesh(va, fa))
+    meshset.add_mesh(pymeshlab.Mesh(vb, fb))
+    rms, largest = [], []
+    for sampled, target in ((0, 1), (1, 0)):
+        reach = pymeshlab.PercentageValue(10)
+        faces = meshset.get_hausdorff_distance(sampledmesh=sampled, targetmesh=target, samplevert=False,
+                                               sampleface=True, samplenum=samples, maxdist=reach)
+        vertices = meshset.get_hausdorff_distance(sampledmesh=sampled, targetmesh=target, samplevert=True,
+                                                  sampleface=False, samplenum=len(va), maxdist=reach)
+        rms.append(faces["RMS"])
+        largest.append(max(faces["max"], vertices["max"]))
+    return max(rms) / diagonal(va), max(largest) / diagonal(va)
+
+
+@pytest.mark.parametrize("name", ["bunny.obj", "horse.ply", "venus_head.stl", "dragon.obj", "dragon_10k.obj",
+                                  "fandisk.obj", "spot.obj", "teapot.obj", "bunny_lowres.off"])
+def test_embedding_distortion_agrees_with_meshlab_dense_sampling(shared_mesh, name):
+    """What embed reports (metrics.moved_distortion, from the shared faces and the moves) is
+    within 2 % of MeshLab's sampling of 10^6 points per surface plus every vertex."""
+    import meshmark
+    from meshmark import io
+
+    mesh = io.load_mesh(shared_mesh(name))
+    marked = meshmark.embed(mesh, "metrics test")
+    assert "surface_method" not in marked.distortion
+    expected_mrms, expected_hausdorff = _meshlab_dense(mesh.vertices, mesh.faces, marked.vertices, mesh.faces)
+    assert marked.distortion["mrms"] == pytest.approx(expected_mrms, rel=0.02)
+    assert marked.distortion["hausdorff"] == pytest.approx(expected_hausdorff, rel=0.02)
+
+
+def test_moved_distortion_matches_known_answers_and_falls_back_beyond_the_fans():
+    vertices, faces = grid()
+    moved = vertices + [0, 0, 1e-4]
+    result = metrics.moved_distortion(vertices, moved, faces)
+    assert result["surface_method"] == "fan"
+    assert result["mrms"] == pytest.approx(1e-4 / math.sqrt(2), rel=1e-9)
+    assert result["hausdorff"] == pytest.approx(1e-4 / math.sqrt(2), rel=1e-9)
+    # A sphere scaled: every point moves by the radius change (less the chord's sag).
+    sphere_v, sphere_f = sphere(4)
+    scaled = metrics.moved_distortion(sphere_v, sphere_v * 1.001, sphere_f)
+    assert scaled["hausdorff"] == pytest.approx(0.001 / diagonal(sphere_v), rel=1e-6)
+    assert scaled["mrms"] == pytest.approx(0.001 / diagonal(sphere_v), rel=1e-3)
+    # Moves beyond the fans' size: the nearest point is elsewhere, so the sampled metric is used.
+    far = metrics.moved_distortion(vertices, vertices + [0.2, 0, 0], faces)
+    assert far["surface_method"] == "sampled"
+    assert far["hausdorff"] == pytest.approx(metrics.hausdorff(vertices, faces, vertices + [0.2, 0, 0], faces))
+    assert metrics.moved_distortion(vertices, vertices.copy(), faces)["mrms"] == 0

@@ -120,6 +120,9 @@ class EmbedResult:
     # For reading the mark back from the file as written (save(verify=True)); never saved.
     _key: object = field(default=None, repr=False)
     _original: tuple | None = field(default=None, repr=False)
+    # What embedding computed of the original (the welded mesh, the scheme's layout), which the
+    # read-back's detection would compute again to the bit.
+    _prepared: tuple | None = field(default=None, repr=False)
 
     def save(self, path, *, force=False, allow_float32=False, record_path=None, verify=True):
         """Write the watermarked mesh (only positions change) and its record.
@@ -241,8 +244,8 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
     _check_precision(source, distortion["rms"], embedding.params.get("strength"))
     notes = []
     if measure and len(source.faces):
-        try:  # one surface sampling serves both distances
-            surface = metrics.distortion(source.vertices, source.faces, vertices, source.faces)
+        try:  # from what embedding knows: the same faces, vertices moved a little (welded: whole fans)
+            surface = metrics.moved_distortion(welded.vertices, embedding.vertices, welded.faces)
             distortion["mrms"], distortion["hausdorff"] = surface["mrms"], surface["hausdorff"]
         except metrics.Unmeasurable as error:  # within a stated memory bound, or not at all
             notes.append(f"{source.name}: {error}")
@@ -267,7 +270,7 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
         "total": measured - started,
         **{f"scheme_{k}": v for k, v in embedding.info.get("timing", {}).items()},
     }
-    info = {k: v for k, v in embedding.info.items() if k not in ("timing", "centroid")}
+    info = {k: v for k, v in embedding.info.items() if k not in ("timing", "centroid", "layout")}
     info["welded_vertices"] = len(welded.vertices)
     if notes:
         info["notes"] = notes
@@ -279,7 +282,7 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
                 f"{payloads.MIN_SLOTS_PER_BIT} of the mesh's {info['slots']} slots each; this mesh carries "
                 f"messages of at most {info['capacity']['max_message_bytes']} bytes")
     return EmbedResult(vertices, source.faces, record, distortion, info, timing, source.source, key,
-                       (source.vertices, source.faces))
+                       (source.vertices, source.faces), (welded, embedding.info.get("layout")))
 
 
 @dataclass
@@ -442,7 +445,7 @@ def embed_within_mrms(mesh, key, mrms, *, tolerance=0.03, attempts=8, stats=None
 
 
 def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEFAULT_FALSE_ALARM,
-           registration=True, scheme=None, detector=None, progress=None) -> Detection:
+           registration=True, scheme=None, detector=None, progress=None, _prepared=None) -> Detection:
     """Decide whether ``suspect`` carries the watermark that ``key`` put in ``original``.
 
     Parameters
@@ -485,7 +488,10 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     notes = _verify(record, where, key, chosen, original_mesh)
     if record is not None and where is not None and _record_is_beside(where, suspect_mesh):
         notes += _pair_mismatch(record, where, suspect_mesh)
-    welded = Welded.of(original_mesh.vertices, original_mesh.faces) if original_mesh else None
+    # _prepared: the welded original and its layout, as embedding made them (the read-back).
+    welded, layout = _prepared if _prepared is not None else (None, None)
+    if welded is None and original_mesh:
+        welded = Welded.of(original_mesh.vertices, original_mesh.faces)
     params, kind, channels = _payload_settings(record, chosen, key, welded)
     n_bits = channels.total
     # A key payload is known whole; of a message payload only the pilot is (see payload.py).
@@ -508,7 +514,8 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     try:
         extraction = chosen.extract(suspect_vertices, suspect_faces,
                                     welded.vertices if welded else None, welded.faces if welded else None,
-                                    key, n_bits, params, expected_bits=expected, options=detector)
+                                    key, n_bits, params, expected_bits=expected, options=detector,
+                                    **({"layout": layout} if layout is not None else {}))
     except ParameterError as error:  # the parameters are the record's: name it (or the suspect)
         raise ParameterError(f"{where or suspect_mesh.name}: {error}") from None
     timing.update({f"extract_{k}": v for k, v in extraction.timing.items()})
@@ -705,7 +712,7 @@ def read_back(result, written, path, *, warn_only=False):
     if not len(faces) and not schemes.get(result.record["scheme"]).blind:
         return  # a point cloud: no surface for the rays; detect says so when it is asked
     detection = detect((written.vertices, written.faces), (vertices, faces), result._key, record=result.record,
-                       registration=False)
+                       registration=False, _prepared=result._prepared if _reusable(result, vertices, faces) else None)
     lost = detection.ber > READ_BACK_LOST_BER if detection.ber is not None else not detection.detected
     p_text = (f"p = {statistics.format_p_value(detection.p_false_positive)}"
               + (f", bit error rate {detection.ber:.2f}" if detection.ber is not None else ""))
@@ -723,6 +730,18 @@ def read_back(result, written, path, *, warn_only=False):
     elif detection.ber is not None and detection.ber > READ_BACK_WARNING_BER:
         warnings.warn(f"{path}: the watermark reads back from the file as written, but weakly ({p_text}); "
                       "a stronger --strength or fewer bits would survive attacks better", UserWarning, stacklevel=4)
+
+
+def _reusable(result, vertices, faces):
+    """Whether what embedding computed of the original still describes it (the same arrays, the
+    record's parameters), so the read-back need not compute it again."""
+    welded, layout = result._prepared or (None, None)
+    if welded is None or layout is None:
+        return False
+    params = result.record["params"]
+    return (result._original[0] is vertices and result._original[1] is faces
+            and all(getattr(layout, name, None) == params.get(name) for name in ("level", "order"))
+            and len(layout.sections) + len(layout.skipped) == params.get("sections"))
 
 
 def _why_unreadable(result, path):

@@ -15,6 +15,11 @@ each surface and measuring the exact distance of each sample to the other surfac
 * a one-sided RMS uses the area-uniform samples only (it estimates a surface integral,
   which vertex samples would bias towards densely meshed regions); a one-sided maximum
   uses the vertices as well, where the largest deviations usually sit.
+
+When the second mesh is the first with its vertices moved a little (same faces, as embedding
+makes it), :func:`moved_distortion` measures the same quantities from what that knows, with no
+sampling and no search structure (see its docstring); its error against MeshLab's sampling is
+tested on the shared meshes (``tests/test_metrics.py``).
 """
 from __future__ import annotations
 
@@ -25,7 +30,7 @@ import pymeshlab
 
 from .errors import ParameterError
 
-__all__ = ["vertex_rmse", "psnr", "hausdorff", "mrms", "distortion", "grid_entries", "Unmeasurable"]
+__all__ = ["vertex_rmse", "psnr", "hausdorff", "mrms", "distortion", "moved_distortion", "grid_entries", "Unmeasurable"]
 
 DEFAULT_SAMPLES = 100_000
 #: The memory bound of a surface distance: MeshLab files every face in each cell of a uniform
@@ -294,3 +299,188 @@ def distortion(va, fa, vb, fb, *, samples=DEFAULT_SAMPLES, seed=0):
         "hausdorff": max(max_ab, max_ba) / diagonal,
         "psnr": psnr(va, vb) if same_count else None,
     }
+
+
+#: Faces per chunk of :func:`moved_distortion`: the temporaries stay in cache and memory bounded.
+_CHUNK = 8_192
+#: :func:`moved_distortion` trusts a vertex's own fan when the vertex moved by at most its
+#: smallest altitude in that fan (then the nearest point of the other surface lies in the fan)...
+RING_REACH = 1.0
+#: ... and falls back to :func:`distortion` (sampling, MeshLab) when more than this share of the
+#: vertices moved farther (a fanned polygon's long thin faces, a displacement beyond the mesh's
+#: own scale).
+RING_MISS_SHARE = 0.01
+
+
+def _point_triangle(p, a, b, c):
+    """Exact distance from each point ``p`` to its triangle ``a, b, c`` (all (3, k) rows). ``p -
+    a`` is meant to be small (``a`` the corner that corresponds to ``p``), so signs are accurate."""
+    ap, e0, e1 = p - a, b - a, c - a
+    normal = _cross(e0, e1)
+    squared = _dot(normal, normal)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = _dot(_cross(ap, e1), normal) / squared  # weight of b of the projection of p
+        v = _dot(_cross(e0, ap), normal) / squared  # weight of c
+        plane = np.abs(_dot(ap, normal)) / np.sqrt(squared)
+    inside = (squared > 0) & (u >= 0) & (v >= 0) & (u + v <= 1)
+    distance = np.where(inside, plane, np.inf)
+    out = np.flatnonzero(~inside)
+    if len(out):  # the nearest point is on the boundary: the nearest of the three edges
+        best = np.full(len(out), np.inf)
+        for start, end in ((a, b), (b, c), (c, a)):
+            s, e = start[:, out], end[:, out] - start[:, out]
+            q = p[:, out] - s
+            ee = _dot(e, e)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = np.clip(np.where(ee > 0, _dot(q, e) / ee, 0.0), 0.0, 1.0)
+            r = q - t * e
+            best = np.minimum(best, np.sqrt(_dot(r, r)))
+        distance[out] = best
+    return distance
+
+
+def _dot(u, v):
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _cross(u, v):
+    return np.stack([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+
+
+def _incident(faces, vertices, n):
+    """The faces incident to any of ``vertices`` (a boolean mask over ``n``), and the mask."""
+    chosen = np.zeros(n, dtype=bool)
+    chosen[vertices] = True
+    return np.flatnonzero(chosen[faces[:, 0]] | chosen[faces[:, 1]] | chosen[faces[:, 2]]), chosen
+
+
+def moved_distortion(va, vb, faces):
+    """:func:`distortion` of a mesh whose vertices moved a little, keeping its faces (what
+    embedding makes): the same figures, measured from what the shared connectivity gives.
+
+    * one-sided RMS (MRMS is the larger): the exact surface integral of the squared distance from
+      each triangle of one mesh to the plane of its own triangle on the other, over the area.
+      That signed distance is linear over the triangle, so the integral has a closed form
+      (``area / 6 * (s0^2 + s1^2 + s2^2 + s0 s1 + s1 s2 + s2 s0)`` from the corners' distances):
+      no sampling noise;
+    * one-sided maximum (Hausdorff is the larger): the exact distance from each vertex to the
+      other mesh's fan of the same vertex (its incident triangles), the largest over vertices.
+      It lies between the smallest distance to the fan's planes and the vertex's own move, so it
+      is computed only for the vertices whose move reaches the largest of those lower bounds.
+
+    Both rest on the nearest point of the other surface lying in the vertex's own fan: true when
+    a vertex moves by less than `RING_REACH` times its smallest altitude in its fan (other sheets
+    of the surface aside). When more than `RING_MISS_SHARE` of the vertices moved farther, this
+    falls back to :func:`distortion` (sampling, MeshLab). Linear in the faces, in chunks, with no
+    search structure. Against MeshLab's dense sampling (``get_hausdorff_distance``, 10^6 points
+    on each surface and every vertex) MRMS and Hausdorff agree within 2 % on the shared meshes
+    (``tests/test_metrics.py``).
+
+    Parameters
+    ----------
+    va, vb : (n, 3) array_like
+        The vertices before and after; ``faces`` index both.
+    faces : (m, 3) array_like
+
+    Returns
+    -------
+    dict
+        As :func:`distortion`, plus ``surface_method``: ``"fan"`` or ``"sampled"`` (the fallback).
+    """
+    va, vb = _vertices(va, "va"), _vertices(vb, "vb")
+    if va.shape != vb.shape:
+        raise ParameterError(f"moved_distortion needs the same vertices, got {len(va)} and {len(vb)}")
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0 or faces.dtype.kind not in "iu":
+        raise ParameterError(f"faces must be integers of shape (m, 3) with m >= 1, got {faces.shape}")
+    if faces.min() < 0 or faces.max() >= len(va):
+        raise ParameterError(f"faces indices must be in [0, {len(va) - 1}]")
+    diagonal = _diagonal(va)
+    n = len(va)
+    step = np.sqrt(np.sum((vb - va) ** 2, axis=1))
+    result = {"rms": float(np.sqrt(np.mean(step**2))) / diagonal}
+    result["psnr"] = math.inf if result["rms"] == 0 else 20.0 * math.log10(1.0 / result["rms"])
+    # Both meshes' coordinates side by side: one gather per corner fetches a vertex before and
+    # after (one cache line), then each chunk is turned into rows, one axis per row.
+    both = np.concatenate([va, vb], axis=1)
+    far = np.zeros(n, dtype=bool)  # moved by more than RING_REACH x an altitude of the fan
+    used = np.zeros(n, dtype=bool)
+    integral, area = {"ab": 0.0, "ba": 0.0}, {"ab": 0.0, "ba": 0.0}
+    for start in range(0, len(faces), _CHUNK):
+        chunk = np.ascontiguousarray(faces[start : start + _CHUNK].T)
+        a, b = _gather(both, chunk)
+        moved = [a[k] - b[k] for k in range(3)]
+        normals = {"a": _cross(a[1] - a[0], a[2] - a[0]), "b": _cross(b[1] - b[0], b[2] - b[0])}
+        sizes = {side: np.sqrt(_dot(normal, normal)) for side, normal in normals.items()}
+        for side, here, there, sign in (("ab", "a", "b", 1.0), ("ba", "b", "a", -1.0)):
+            # Each corner's signed distance to the plane of the other's triangle: linear over the
+            # face (a degenerate triangle of the other: the corner's distance to its own copy).
+            with np.errstate(divide="ignore", invalid="ignore"):
+                scale = sign / sizes[there]
+                s = [_dot(m, normals[there]) * scale for m in moved]
+            flat = np.flatnonzero(sizes[there] == 0)
+            for k in range(3 if len(flat) else 0):
+                s[k][flat] = np.sqrt(_dot(moved[k][:, flat], moved[k][:, flat]))
+            face_area = 0.5 * sizes[here]
+            # s0^2 + s1^2 + s2^2 + s0 s1 + s1 s2 + s2 s0 = ((s0 + s1 + s2)^2 + s0^2 + s1^2 + s2^2) / 2
+            total = s[0] + s[1] + s[2]
+            integral[side] += float(np.dot(face_area, total * total + s[0] * s[0] + s[1] * s[1] + s[2] * s[2])) / 12.0
+            area[side] += float(face_area.sum())
+        for k in range(3):
+            used[chunk[k]] = True
+            opposite = a[(k + 2) % 3] - a[(k + 1) % 3]
+            # step > altitude = |normal| / |opposite|, without dividing by a zero edge
+            beyond = np.take(step, chunk[k]) * np.sqrt(_dot(opposite, opposite)) > RING_REACH * sizes["a"]
+            far[chunk[k][beyond]] = True
+    if np.count_nonzero(far) > RING_MISS_SHARE * np.count_nonzero(used):
+        surface = distortion(va, faces, vb, faces)
+        return {**result, "mrms": surface["mrms"], "hausdorff": surface["hausdorff"], "surface_method": "sampled"}
+    rms = [math.sqrt(max(integral[side], 0.0) / area[side]) if area[side] > 0 else float(np.sqrt(np.mean(step[used] ** 2)))
+           for side in ("ab", "ba")]
+    result["mrms"] = max(rms) / diagonal
+    result["hausdorff"] = max(_largest_fan_distance(both, faces, step, used, False),
+                              _largest_fan_distance(both, faces, step, used, True)) / diagonal
+    result["surface_method"] = "fan"
+    return result
+
+
+#: How many of the farthest-moved vertices give :func:`_largest_fan_distance` its first bound.
+_PROBES = 1_000
+
+
+def _gather(both, chunk):
+    """The corners of a chunk of faces (3, k) on both meshes, as lists of three (3, k) rows."""
+    corners = [np.take(both, corner, axis=0).T for corner in chunk]
+    return [np.ascontiguousarray(c[:3]) for c in corners], [np.ascontiguousarray(c[3:]) for c in corners]
+
+
+def _largest_fan_distance(both, faces, step, used, swap):
+    """The largest over vertices of the exact distance from a vertex of one mesh (``swap``: the
+    second) to the other's fan of the same vertex. That distance is at most the vertex's move (its
+    copy lies on the fan), so once the farthest-moved vertices give a first largest distance,
+    only vertices that moved at least that far can beat it: two exact passes over few fans."""
+    vertices = np.flatnonzero(used)
+    if not len(vertices):
+        return 0.0
+    probes = vertices[np.argpartition(step[vertices], -min(_PROBES, len(vertices)))[-_PROBES:]]
+    floor = float(_fan_distances(both, faces, probes, swap).max())
+    candidates = vertices[step[vertices] >= floor]
+    return max(floor, float(_fan_distances(both, faces, candidates, swap).max())) if len(candidates) else floor
+
+
+def _fan_distances(both, faces, vertices, swap):
+    """Exact distance from each of ``vertices`` of one mesh to the other's fan of it."""
+    incident, chosen = _incident(faces, vertices, len(both))
+    nearest = np.full(len(both), np.inf)
+    for start in range(0, len(incident), _CHUNK):
+        chunk = np.ascontiguousarray(faces[incident[start : start + _CHUNK]].T)
+        here, there = _gather(both, chunk)
+        if swap:
+            here, there = there, here
+        for k in range(3):
+            wanted = np.flatnonzero(chosen[chunk[k]])
+            if not len(wanted):
+                continue
+            corner = [there[(k + j) % 3][:, wanted] for j in range(3)]
+            np.minimum.at(nearest, chunk[k][wanted], _point_triangle(here[k][:, wanted], *corner))
+    return nearest[vertices]

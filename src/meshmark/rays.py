@@ -28,6 +28,26 @@ _CHUNK = 65_536
 _RAY_CHUNK = 20_000
 
 
+#: A suspect vertex within this share of its norm of its target's ray lies on that ray for
+#: `Surface.fan_hits` (rounding of a move along the ray is about 1e-16 of it).
+ON_RAY = 1e-12
+
+
+def _along_ray(vertices, index, centre, unit):
+    """Distance along each unit ray (k, 3) from ``centre`` of the vertex ``index`` of that ray, and
+    the vertex's distance from the ray, one coordinate at a time."""
+    along = np.zeros(len(index))
+    offsets = []
+    for axis in range(3):
+        w = np.take(vertices[:, axis], index) - centre[axis]
+        offsets.append(w)
+        along += w * unit[:, axis]
+    off = np.zeros(len(index))
+    for axis in range(3):
+        off += (offsets[axis] - along * unit[:, axis]) ** 2
+    return along, np.sqrt(off)
+
+
 class Surface:
     """A triangle mesh prepared once for many ray queries (double-precision hits).
 
@@ -161,19 +181,35 @@ class Surface:
         centre = np.asarray(centre, dtype=float) - self.origin
         offset = np.asarray(targets, dtype=float) - self.origin - centre
         rho = np.linalg.norm(offset, axis=1)
-        # The ray of each suspect vertex, (3, n); zero (never a hit) for vertices without one.
+        unit = offset / np.where(rho > 0, rho, 1.0)[:, None]
+        vertex_of_target = np.asarray(vertex_of_target)
+        # A suspect vertex on its target's ray (a copy moved only along the rays, as embedding
+        # moves it) is where that ray meets its fan: its distance along the ray is the hit.
+        along, off_ray = _along_ray(self.vertices, vertex_of_target, centre, unit)
+        on_ray = (rho > 0) & (off_ray <= ON_RAY * rho)
+        result = np.where(on_ray, along, np.nan)
+        rest = np.flatnonzero(~on_ray & (rho > 0))
+        if not len(rest):
+            return result
+        # The ray of each remaining suspect vertex, (3, n); zero (never a hit) for the others.
         directions = np.zeros((3, len(self.vertices)))
-        directions[:, vertex_of_target] = (offset / np.where(rho > 0, rho, 1.0)[:, None]).T
+        directions[:, vertex_of_target[rest]] = unit[rest].T
+        wanted = np.zeros(len(self.vertices), dtype=bool)
+        wanted[vertex_of_target[rest]] = True
+        rows = self._face_rows
+        triangles = slice(None) if len(rest) == len(rho) else np.flatnonzero(wanted[rows[0]] | wanted[rows[1]] | wanted[rows[2]])
+        count = len(self.faces) if isinstance(triangles, slice) else len(triangles)
         distance = np.full(len(self.vertices), np.nan)
-        for start in range(0, len(self.faces), _CHUNK):
-            chunk = slice(start, start + _CHUNK)
+        for start in range(0, count, _CHUNK):
+            chunk = slice(start, start + _CHUNK) if isinstance(triangles, slice) else triangles[start : start + _CHUNK]
             terms = self._terms(centre, chunk)
-            for vertex in self._face_rows[:, chunk]:
+            for vertex in rows[:, chunk]:
                 t = self._hits(terms, np.take(directions, vertex, axis=1))
                 hit = np.isfinite(t)
                 # A fold-free fan is pierced once; hits on shared edges agree to rounding.
                 distance[vertex[hit]] = t[hit]
-        return distance[vertex_of_target]
+        result[rest] = distance[vertex_of_target[rest]]
+        return result
 
     def cast_through(self, centre, targets, diagonal, accept=None):
         """Hits of the rays from ``centre`` through ``targets`` that lie nearest to each target.

@@ -128,6 +128,7 @@ class BNBWScheme(Scheme):
             "sections_skipped": layout.skipped,
             "centroid": layout.centre.tolist(),
             "timing": {"prepare": prepared - started, "modulate": done - prepared},
+            "layout": layout,  # for the read-back's detection (meshmark.api), never saved
         }
         return Embedding(watermarked, resolved, info)
 
