@@ -260,12 +260,14 @@ class _Level:
     def p_transpose_times(self, fine):
         # Coarse column p_first + c collects entry c of each row: a weighted histogram.
         out = np.zeros(self.n_coarse)
-        for j0, j1, rows in _column_blocks(self.p_first, self.n_coarse, self.order):
+        entries, first = self.p_entries, self.p_first
+        for j0, j1, rows in _column_blocks(first, self.n_coarse, self.order):
             for c, (r0, r1) in enumerate(rows):
-                out[j0:j1] += np.bincount(
-                    self.p_first[r0:r1] + (c - j0), weights=self.p_entries[c, r0:r1] * fine[r0:r1],
-                    minlength=j1 - j0,
-                )
+                if _in_pairs(first, r0, r1, j0 - c, j1 - j0):
+                    out[j0:j1] += entries[c, r0:r1:2] * fine[r0:r1:2] + entries[c, r0 + 1:r1:2] * fine[r0 + 1:r1:2]
+                else:
+                    out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
+                                              minlength=j1 - j0)
         return out
 
     def _rows(self, a):
@@ -380,16 +382,24 @@ def _null_vectors(p_entries, p_first, window, typical, order, out):
         return slice(w0 + a, w0 + a + 2 * m - 1, 2) if strided else window + a
 
     # Oslo rows may start with exact zeros, so a window begins at its first row's first non-zero.
-    start = p_first[rows(0)] + np.argmax(p_entries[:, rows(0)] != 0, axis=0)
-    offset = np.stack([p_first[rows(a)] for a in range(k + 1)]) - start
-    odd = np.flatnonzero(np.any(offset != typical[:, None], axis=0))
+    # (Its leading zeros counted entry by entry: argmax over the short axis is slow.)
+    leading = p_entries[0, rows(0)] == 0
+    start = p_first[rows(0)] + leading
+    for c in range(1, k - 1):
+        leading = leading & (p_entries[c, rows(0)] == 0)
+        start += leading
+    offset = [p_first[rows(a)] - start for a in range(k + 1)]
+    differs = offset[0] != typical[0]
+    for a in range(1, k + 1):
+        differs |= offset[a] != typical[a]
+    odd = np.flatnonzero(differs)
     # system[c][a][j] = P[window_j + a, start_j + c]: per window, k equations in k + 1 unknowns.
     system = [[None] * (k + 1) for _ in range(k)]
     for a in range(k + 1):
         entries = p_entries[:, rows(a)]
         if strided and odd.size:
             entries = entries.copy()  # the odd windows' entries are written into its rows
-        shift = np.arange(k)[:, None] - offset[a, odd]
+        shift = np.arange(k)[:, None] - offset[a][odd]
         picked = np.take_along_axis(entries[:, odd], np.clip(shift, 0, k - 1), axis=0)
         picked[(shift < 0) | (shift >= k)] = 0.0
         for c in range(k):
@@ -443,12 +453,28 @@ def _banded_gram_p(p_entries, p_first, n_coarse, order):
     bands = np.zeros((k, n_coarse))
     for j0, j1, rows in _column_blocks(p_first, n_coarse, k):
         for c, (r0, r1) in enumerate(rows):
-            index = p_first[r0:r1] + (c - j0)
+            pairs = _in_pairs(p_first, r0, r1, j0 - c, j1 - j0)
             for d in range(k - c):
-                bands[d, j0:j1] += np.bincount(
-                    index, weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1], minlength=j1 - j0
-                )
+                if pairs:  # each column's two rows, summed in row order as a histogram would
+                    bands[d, j0:j1] += (p_entries[c, r0:r1:2] * p_entries[c + d, r0:r1:2]
+                                        + p_entries[c, r0 + 1:r1:2] * p_entries[c + d, r0 + 1:r1:2])
+                else:
+                    bands[d, j0:j1] += np.bincount(
+                        p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
+                        minlength=j1 - j0,
+                    )
     return bands
+
+
+def _in_pairs(p_first, r0, r1, first_column, columns):
+    """Whether rows ``r0 .. r1`` start at columns ``first_column``, ``first_column + 1``, ... two
+    rows each (the rows of P away from a sequence's ends): then a column's terms are the sum of
+    two strided slices."""
+    if r1 - r0 != 2 * columns or columns == 0:
+        return False
+    even, odd = p_first[r0:r1:2], p_first[r0 + 1:r1:2]
+    return bool(even[0] == first_column and even[-1] == first_column + columns - 1
+                and np.array_equal(even, odd) and np.all(np.diff(even) == 1))
 
 
 def _column_blocks(p_first, n_coarse, order):
