@@ -147,11 +147,14 @@ class EmbedResult:
             raise MeshFileError(record_path, "its folder does not exist")
         if record_path.exists() and not _looks_like_record(record_path):
             raise MeshFileError(record_path, "exists and is not a meshmark record; refusing to overwrite it even with --force")
+        started = time.perf_counter()
         pieces = self.encode(path, force=force, allow_float32=allow_float32, verify=verify)
         # One unit, the record first (io.atomic): never a mesh without its record, or beside another's.
         with Transaction([record_path, path], replace=force) as transaction:
             self.stage(transaction, path, record_path, pieces)
             _publish(transaction, path)
+        self.timing["save"] = time.perf_counter() - started  # the read-back included
+        self.timing["total"] = sum(self.timing.get(k, 0.0) for k in ("prepare", "embed", "measure", "save"))
         return record_path
 
     def encode(self, path, *, force=False, allow_float32=False, verify=True):
@@ -164,7 +167,10 @@ class EmbedResult:
             allow_float32 = True  # the rounding is far below the mark, or accepted
         check = None
         if verify and self._key is not None and self._original is not None:
-            check = lambda written: read_back(self, written, path, warn_only=accepted)  # noqa: E731
+            def check(written):
+                started = time.perf_counter()
+                read_back(self, written, path, warn_only=accepted)
+                self.timing["read_back"] = time.perf_counter() - started
         check_target(path, force=force, source=self.source.path if self.source is not None else None)
         if self.source is not None:
             return io.encode_mesh(self.source, self.vertices, path, allow_float32=allow_float32, check=check)

@@ -110,8 +110,15 @@ def vertex_normals(face_vectors, faces, n):
 
 def boundary_vertices(faces, n):
     """Vertices on an edge used by only one triangle."""
-    a, b = faces, np.roll(faces, -1, axis=1)  # the edges (0, 1), (1, 2), (2, 0) of each face
-    keys = (np.minimum(a, b) * n + np.maximum(a, b)).ravel()
+    faces = np.asarray(faces)
+    m = len(faces)
+    keys = np.empty(3 * m, dtype=np.int64)
+    for k in range(3):  # the edges (0, 1), (1, 2), (2, 0) of each face, built in place
+        a, b = faces[:, k], faces[:, (k + 1) % 3]
+        key = keys[k * m : (k + 1) * m]
+        np.minimum(a, b, out=key, casting="unsafe")
+        key *= n
+        key += np.maximum(a, b)
     keys.sort()
     lone = np.ones(len(keys), dtype=bool)  # a key equal to neither neighbour occurs once
     lone[1:] &= keys[1:] != keys[:-1]

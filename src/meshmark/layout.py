@@ -31,6 +31,7 @@ from .geometry import bbox_diagonal, corners, cross, length, unit_normals, verte
 from .smoothing import first_step, lazy_walks
 
 LAYOUTS = ("angle", "area")
+_FACE_CHUNK = 8_192
 
 
 def surface_centroid(vertices, faces):
@@ -42,18 +43,30 @@ def _centroid_and_area_vectors(vertices, faces):
     """The area-weighted centroid, and each face's cross product of two edges as a (3, m) array
     (None for a point cloud), which the readability test reuses instead of gathering again."""
     vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces)
     if len(faces) == 0:
         return vertices.mean(axis=0), None
-    a, b, c = corners(vertices, faces)
-    area_vectors = cross(b - a, c - a)
-    area = 0.5 * length(area_vectors)
+    m = len(faces)
+    area_vectors = np.empty((3, m))
+    area = np.empty(m)
+    running = np.zeros((3, 1))
+    coordinates = np.ascontiguousarray(vertices.T)
+    # In chunks of faces whose temporaries stay in cache, with the same arithmetic per face as
+    # on whole rows, so every value is the same to the bit. The weighted corners are summed in
+    # face order (as the sum over the rows of an (m, 3) array did before): a cumulative sum
+    # along each row, carried from chunk to chunk.
+    for start in range(0, m, _FACE_CHUNK):
+        chunk = slice(start, start + _FACE_CHUNK)
+        a, b, c = (np.take(coordinates, corner, axis=1) for corner in np.ascontiguousarray(faces[chunk].T))
+        vectors = area_vectors[:, chunk]
+        vectors[...] = cross(b - a, c - a)
+        area[chunk] = 0.5 * length(vectors)
+        weighted = (a + b + c) / 3.0 * area[chunk]
+        running = np.cumsum(np.concatenate([running, weighted], axis=1), axis=1)[:, -1:]
     total = area.sum()
     if not total > 0:
         return vertices[np.unique(faces)].mean(axis=0), area_vectors
-    # Summed in face order, as the sum over the rows of an (m, 3) array did before, so that the
-    # centre stays the same to the bit; a cumulative sum along each row does it 4 x faster.
-    weighted = (a + b + c) / 3.0 * area
-    return np.cumsum(weighted, axis=1)[:, -1] / total, area_vectors
+    return running[:, 0] / total, area_vectors
 
 
 def section_grid(count):

@@ -26,6 +26,7 @@ _OFFSET = 1e-6
 # numpy's per-call cost, few enough that the temporaries stay in cache and memory stays bounded.
 _CHUNK = 65_536
 _RAY_CHUNK = 20_000
+_FAN_CHUNK = 8_192
 
 
 #: A suspect vertex within this share of its norm of its target's ray lies on that ray for
@@ -92,6 +93,11 @@ class Surface:
         dot products of ``d`` with ``w``, ``r`` and ``q`` (scalar triple products rearranged),
         so each ray costs three dot products instead of two cross products."""
         a, b, c = (np.take(self._coordinates, self._face_rows[k, triangle], axis=1) for k in range(3))
+        return self._terms_of(centre, a, b, c)
+
+    @staticmethod
+    def _terms_of(centre, a, b, c):
+        """`_terms` of the triangles with corners ``a, b, c`` ((3, k) rows)."""
         e1, e2, s = b - a, c - a, centre[:, None] - a
         q = cross(s, e1)
         return cross(e2, e1), cross(e2, s), q, dot(e2, q)
@@ -191,20 +197,24 @@ class Surface:
         rest = np.flatnonzero(~on_ray & (rho > 0))
         if not len(rest):
             return result
-        # The ray of each remaining suspect vertex, (3, n); zero (never a hit) for the others.
-        directions = np.zeros((3, len(self.vertices)))
-        directions[:, vertex_of_target[rest]] = unit[rest].T
-        wanted = np.zeros(len(self.vertices), dtype=bool)
-        wanted[vertex_of_target[rest]] = True
-        rows = self._face_rows
-        triangles = slice(None) if len(rest) == len(rho) else np.flatnonzero(wanted[rows[0]] | wanted[rows[1]] | wanted[rows[2]])
-        count = len(self.faces) if isinstance(triangles, slice) else len(triangles)
+        # Each suspect vertex's coordinates and the ray of its target beside them, (n, 6) (zero
+        # rays, never a hit, for the others): one gather per corner fetches both.
+        table = np.zeros((len(self.vertices), 6))
+        table[:, :3] = self.vertices
+        table[vertex_of_target[rest], 3:] = unit[rest]
+        faces = self.faces
+        if len(rest) < len(rho):  # only the fans of the remaining vertices
+            wanted = np.zeros(len(self.vertices), dtype=bool)
+            wanted[vertex_of_target[rest]] = True
+            faces = faces[wanted[faces[:, 0]] | wanted[faces[:, 1]] | wanted[faces[:, 2]]]
         distance = np.full(len(self.vertices), np.nan)
-        for start in range(0, count, _CHUNK):
-            chunk = slice(start, start + _CHUNK) if isinstance(triangles, slice) else triangles[start : start + _CHUNK]
-            terms = self._terms(centre, chunk)
-            for vertex in rows[:, chunk]:
-                t = self._hits(terms, np.take(directions, vertex, axis=1))
+        for start in range(0, len(faces), _FAN_CHUNK):
+            rows = np.ascontiguousarray(faces[start : start + _FAN_CHUNK].T)
+            gathered = [np.take(table, corner, axis=0).T for corner in rows]
+            a, b, c = (np.ascontiguousarray(g[:3]) for g in gathered)
+            terms = self._terms_of(centre, a, b, c)
+            for vertex, g in zip(rows, gathered):
+                t = self._hits(terms, np.ascontiguousarray(g[3:]))
                 hit = np.isfinite(t)
                 # A fold-free fan is pierced once; hits on shared edges agree to rounding.
                 distance[vertex[hit]] = t[hit]

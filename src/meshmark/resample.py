@@ -30,6 +30,7 @@ MIN_FAN_COSINE = 0.05
 MAX_DEVIATION = 0.01
 OUTLIER_FACTOR = 10.0
 ROUNDING = 1e-12
+_FACE_CHUNK = 8_192
 
 
 @dataclass(frozen=True)
@@ -81,14 +82,17 @@ def readable_vertices(layout):
     used = layout.used
     # Geometry one coordinate per row, (3, n) and (3, m): whole-array passes stay contiguous.
     rays = np.ascontiguousarray(layout.rays.T)
-    face_corners = np.ascontiguousarray(faces.T)
     face_normals, normals = layout.face_normals, layout.vertex_normals
     along = dot(normals, rays)
     facing = np.sign(along)
     folded = np.zeros(layout.n, dtype=bool)
-    for v in face_corners:
-        face_cos = dot(face_normals, np.take(rays, v, axis=1)) * facing[v]
-        folded[v[face_cos < MIN_FAN_COSINE]] = True
+    # In chunks of faces whose temporaries stay in cache (several times faster than whole rows).
+    for start in range(0, len(faces), _FACE_CHUNK):
+        corners = np.ascontiguousarray(faces[start : start + _FACE_CHUNK].T)
+        chunk_normals = face_normals[:, start : start + _FACE_CHUNK]
+        for v in corners:
+            face_cos = dot(chunk_normals, np.take(rays, v, axis=1)) * facing[v]
+            folded[v[face_cos < MIN_FAN_COSINE]] = True
     readable[used] = (np.abs(along[used]) >= MIN_COSINE) & ~folded[used]
     readable[boundary_vertices(faces, layout.n)] = False
     return readable
