@@ -17,7 +17,7 @@ Every figure is a fresh process, start-up, imports and file I/O included, timed 
 
 The meshes are ``benchmarks/scale.py``'s: the shared bunny midpoint-subdivided and decimated to
 size, with 1e-4 relief noise. With ``--large N`` the bunny is only subdivided (until it has at
-least 0.9 N vertices: 9.2 million for 10^7), and ``meshmark embed`` and ``detect`` of it and of
+least N / 2 vertices: 8.9 million for 10^7), and ``meshmark embed`` and ``detect`` of it and of
 the ``--size`` mesh and a 10^5 mesh give time per vertex (the library's own stages, from
 ``--json``'s timing, so start-up does not flatter the large mesh) and peak RSS per vertex.
 Runs alternate and the best of ``--repeat`` is kept; the load average is printed before and
@@ -78,13 +78,13 @@ def make(mesh, size, path):
 
 def make_large(mesh, size, path):
     """The mesh subdivided (never decimated: that would take longer than everything else) until it
-    has at least 0.9 x ``size`` vertices, with the same relief noise; in a process of its own."""
+    has at least half of ``size`` vertices, with the same relief noise; in a process of its own."""
     if not path.exists():
         code = (
             "import sys, numpy as np\n"
             "from meshmark import attacks, io\n"
             "m = io.load_mesh(sys.argv[1]); v, f = m.vertices, m.faces\n"
-            "while len(v) < 0.9 * float(sys.argv[2]):\n"
+            "while len(v) < 0.5 * float(sys.argv[2]):\n"
             "    v, f = attacks.apply('subdivide:method=midpoint', v, f)\n"
             "rng = np.random.default_rng(0)\n"
             "v = v + rng.normal(scale=1e-4 * np.linalg.norm(np.ptp(v, axis=0)), size=v.shape)\n"

@@ -244,7 +244,8 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
         embedding = chosen.embed(welded.vertices, welded.faces, key, payload.bits, **params)
     except ParameterError as error:
         raise ParameterError(f"{source.name}: {error}") from None
-    vertices = embedding.vertices[welded.inverse]
+    # Every file vertex its welded vertex's position (no copy when nothing was welded).
+    vertices = embedding.vertices if len(welded.vertices) == len(source.vertices) else embedding.vertices[welded.inverse]
     embedded = time.perf_counter()
     distortion = {"rms": metrics.vertex_rmse(source.vertices, vertices), "psnr": metrics.psnr(source.vertices, vertices)}
     _check_precision(source, distortion["rms"], embedding.params.get("strength"))
@@ -488,10 +489,14 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     key = as_key(key)
     suspect_mesh = _as_mesh(suspect, "suspect")
     original_mesh = _as_mesh(original, "original") if original is not None else None
+    for given, mesh in ((suspect, suspect_mesh), (original, original_mesh)):
+        if isinstance(given, (str, os.PathLike)) and mesh.source is not None:
+            mesh.source._source = None  # the file's bytes, kept for writing it back, which detection never does
     record, where = _find_record(record, suspect_mesh)
     chosen = schemes.get(record["scheme"] if record else (scheme or schemes.DEFAULT))
     _check_inputs(chosen, suspect_mesh, original_mesh)
-    notes = _verify(record, where, key, chosen, original_mesh)
+    # The read-back's record was made from this very original a moment ago: its hash needs no check.
+    notes = _verify(record, where, key, chosen, original_mesh if _prepared is None else None)
     if record is not None and where is not None and _record_is_beside(where, suspect_mesh):
         notes += _pair_mismatch(record, where, suspect_mesh)
     # _prepared: the welded original and its layout, as embedding made them (the read-back).

@@ -182,8 +182,15 @@ class Layout:
 
     @functools.cached_property
     def face_normals(self):
-        """Unit normals of the faces, (3, m) (zero for degenerate faces)."""
-        return unit_normals(self._area_vectors)
+        """Unit normals of the faces, (3, m) (zero for degenerate faces), made in place of the
+        faces' cross products, which nothing else needs (one (3, m) array less)."""
+        vectors, self._area_vectors = self._area_vectors, None
+        if vectors is None:  # a point cloud
+            return unit_normals(np.zeros((3, 0)))
+        size = length(vectors)
+        size[size == 0] = 1.0
+        vectors /= size
+        return vectors
 
     @functools.cached_property
     def vertex_normals(self):

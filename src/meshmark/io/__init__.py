@@ -272,8 +272,7 @@ def _checked(out_path, fmt, pieces, check):
     """The pieces of a file, after ``check`` has seen the mesh they parse back into."""
     if check is None:
         return pieces
-    pieces = [bytes(piece) for piece in pieces]
-    data = b"".join(pieces)
+    data = b"".join(pieces)  # from the pieces' buffers: no copy of each first
     mesh = _FORMAT_MODULES[fmt].load(out_path, data)
     check_loaded(out_path, mesh)
     check(mesh)

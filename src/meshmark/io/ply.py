@@ -424,7 +424,8 @@ class _PlyBinarySource:
         for axis, i in enumerate(self.xyz):
             new[f"p{i}"] = v[:, axis]
         view = memoryview(self.data)
-        return [b"".join(lines), view[self.header.body : self.vstart], new.tobytes(), view[self.vstop :]]
+        # The new records as a buffer, not a copy of them as bytes (written or joined as they are).
+        return [b"".join(lines), view[self.header.body : self.vstart], memoryview(new).cast("B"), view[self.vstop :]]
 
 
 def encode_new(out_path, v, f, colors):
