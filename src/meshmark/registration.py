@@ -25,6 +25,7 @@ vertices (within 1e-6 of the diagonal) is refined from the identity only, and on
 of the original's very vertices gets the exact identity.
 """
 
+import contextlib
 from dataclasses import dataclass
 from itertools import permutations, product
 
@@ -505,10 +506,42 @@ class _SurfacePoints:
         return self.match(query, bound)[0]
 
 
+#: While a :func:`shared_targets` block runs: the `_Target`s built in it, by original and
+#: random state, so that registration and the affine fit of one suspect prepare the original once.
+_SHARED = None
+
+
+@contextlib.contextmanager
+def shared_targets():
+    """Within this block, a `_Target` of the same original arrays (the same objects) built from
+    a generator in the same state is built once: later ones copy it and leave the generator in
+    the state building it left, so every result is what building it again would give."""
+    global _SHARED
+    outer = _SHARED
+    _SHARED = {} if outer is None else outer
+    try:
+        yield
+    finally:
+        _SHARED = outer
+
+
 class _Target:
     """The original prepared once: trees, normals, samples and moments."""
 
     def __init__(self, vertices, faces, rng):
+        key = None
+        if _SHARED is not None:
+            key = (id(vertices), id(faces), repr(rng.bit_generator.state))
+            known = _SHARED.get(key)
+            if known is not None and known[1] is vertices and known[2] is faces:
+                self.__dict__.update(known[0].__dict__)
+                rng.bit_generator.state = known[3]
+                return
+        self._build(vertices, faces, rng)
+        if key is not None:
+            _SHARED[key] = (self, vertices, faces, rng.bit_generator.state)
+
+    def _build(self, vertices, faces, rng):
         self.vertices = vertices
         self.diagonal = bbox_diagonal(vertices)
         if self.diagonal == 0:

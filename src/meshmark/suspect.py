@@ -12,7 +12,7 @@ import numpy as np
 
 from .affine import fit_affine
 from .geometry import Welded
-from .registration import register
+from .registration import register, shared_targets
 from .smoothing import cancel_smoothing
 
 def no_registration():
@@ -51,8 +51,9 @@ def prepare_suspect(suspect_vertices, suspect_faces, original_vertices, original
         suspect_faces = reference[1]
     report = no_registration()
     if registration:
-        reg = register(suspect_vertices, suspect_faces, *reference)
-        affine = fit_affine(suspect_vertices, suspect_faces, *reference, reg.transform)
+        with shared_targets():  # the original prepared once for both fits
+            reg = register(suspect_vertices, suspect_faces, *reference)
+            affine = fit_affine(suspect_vertices, suspect_faces, *reference, reg.transform)
         if affine.transform is None:
             suspect_vertices = reg.transform.apply(suspect_vertices)
             report = {
