@@ -20,8 +20,8 @@ size, with 1e-4 relief noise. With ``--large N`` the bunny is only subdivided (u
 least N / 2 vertices: 8.9 million for 10^7), and ``meshmark embed`` and ``detect`` of it and of
 the ``--size`` mesh and a 10^5 mesh give time per vertex (the library's own stages, from
 ``--json``'s timing, so start-up does not flatter the large mesh) and peak RSS per vertex.
-Runs alternate and the best of ``--repeat`` is kept; the load average is printed before and
-after. ``measure()`` returns everything as a dict (what ``benchmarks/performance.py`` calls);
+Runs alternate and the best of ``--repeat`` is kept (the attacked copies are detected once);
+the load average is printed before and after. ``measure()`` returns everything as a dict (what ``benchmarks/performance.py`` calls);
 ``--json FILE`` writes it.
 """
 import argparse
@@ -126,7 +126,7 @@ def commands(folder, big, repeat, attacks=("simplified", "cropped")):
         keep("load_save", *process(sys.executable, "-c", LOAD_SAVE, big, copy)[:2])
         keep("embed", *meshmark("embed", big, "-o", marked, "--key", KEY, "--json", "--force"))
         keep("detect", *meshmark("detect", marked, "--original", big, "--key", KEY, "--json"))
-        for kind in attacks:
+        for kind in attacks if attempt == 0 else ():  # once: each takes far longer than the rest
             suspect = attacked(marked, kind, folder / f"{big.stem}_{kind}.ply")
             keep(f"detect_{kind}", *meshmark("detect", suspect, "--original", big, "--key", KEY, "--json",
                                               "--record", record))

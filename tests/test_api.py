@@ -255,3 +255,26 @@ def test_a_message_whose_tag_checks_is_evidence_when_the_pilot_falls_short(messa
     report = meshmark.detect((marked.vertices, f), (v, f), KEY, record=marked.record)
     assert report.message == "ACME 2026" and report.message_ok
     assert report.detected and report.p_false_positive == 2.0 ** -31
+
+
+def test_the_read_back_reuses_what_embedding_computed_and_reads_the_same():
+    """The read-back's detection takes the welded original and the layout from embedding; its
+    verdict, bits and p-value are those of a detection that builds them again."""
+    vertices, faces = demo_mesh()
+    marked = meshmark.embed((vertices, faces), "reuse")
+    assert marked._prepared is not None and marked._prepared[1] is not None
+    again = meshmark.detect((marked.vertices, faces), marked._original, "reuse", record=marked.record,
+                            registration=False)
+    reused = meshmark.detect((marked.vertices, faces), marked._original, "reuse", record=marked.record,
+                             registration=False, _prepared=marked._prepared)
+    assert reused.detected and again.detected
+    np.testing.assert_array_equal(reused.bits, again.bits)
+    assert reused.p_false_positive == again.p_false_positive
+    np.testing.assert_array_equal(reused.vertex_deviation, again.vertex_deviation)
+    # A copy that lost the mark still fails the read-back (nothing written).
+    from meshmark.api import read_back
+    from meshmark.errors import MeshFileError
+
+    lost = io.MeshData(None, "ply", np.asarray(marked._original[0]).copy(), faces)
+    with pytest.raises(MeshFileError, match="does not read back"):
+        read_back(marked, lost, "out.ply")

@@ -78,3 +78,26 @@ def test_coordinates_far_from_the_origin_keep_double_precision_with_origin_at_th
 def test_a_mesh_without_triangles_is_refused():
     with pytest.raises(ParameterError, match="triangle faces"):
         Surface(np.zeros((3, 3)), np.empty((0, 3), dtype=int))
+
+
+def test_fan_hits_of_vertices_on_their_rays_equal_the_intersections(blob, monkeypatch):
+    """A suspect moved only along the rays (as embedding moves it): its vertex on each ray is
+    taken as the hit, which agrees with intersecting the fan to rounding; off the rays the fans
+    are intersected."""
+    from meshmark import rays
+
+    vertices, faces, centre, _ = blob
+    rng = np.random.default_rng(1)
+    moved = centre + (vertices - centre) * (1 + 1e-4 * rng.standard_normal(len(vertices)))[:, None]
+    index = np.arange(len(vertices))
+    shortcut = Surface(moved, faces, origin=centre).fan_hits(centre, vertices, index)
+    monkeypatch.setattr(rays, "ON_RAY", -1.0)  # never on the ray: every fan intersected
+    intersected = Surface(moved, faces, origin=centre).fan_hits(centre, vertices, index)
+    assert np.isfinite(shortcut).all()
+    np.testing.assert_allclose(shortcut, intersected, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(shortcut, np.linalg.norm(moved - centre, axis=1), rtol=1e-14)
+    monkeypatch.setattr(rays, "ON_RAY", 1e-12)
+    off = moved + 1e-3 * bbox_diagonal(vertices) * rng.standard_normal(moved.shape)
+    mixed = Surface(off, faces, origin=centre).fan_hits(centre, vertices, index)
+    monkeypatch.setattr(rays, "ON_RAY", -1.0)
+    np.testing.assert_array_equal(mixed, Surface(off, faces, origin=centre).fan_hits(centre, vertices, index))
