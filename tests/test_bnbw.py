@@ -115,6 +115,53 @@ def test_prebuilt_basis_gives_the_same_coefficients():
         np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.parametrize("order", [2, 3, 4, 5, 6])
+def test_results_do_not_depend_on_the_block_size_or_on_the_batching(order, monkeypatch):
+    """The operators are built in blocks of rows, windows and columns, and sequences are packed
+    end to end; neither may change a single bit."""
+    rng = np.random.default_rng(order)
+    parts = [np.sort(rng.lognormal(size=n)) for n in (bnbw.min_length(order, 3), 61, 400, 1500)]
+    parts.append(np.sort(rng.integers(0, 40, 300).astype(float)))  # ties
+    knots = [bnbw.hartley_judd(p, order) for p in parts]
+    values = np.concatenate(parts)
+
+    def everything():
+        b = bnbw.Bases(knots, order, 3)
+        coeffs = b.analyze(values)
+        steps = [(s.p_entries, s.p_first, s.q_entries, s.p_cholesky, s.q_cholesky) for s in b._levels]
+        return steps, coeffs, b.synthesize(coeffs), b.synthesize_detail(coeffs[1])
+
+    reference = everything()
+    monkeypatch.setattr(bnbw, "BLOCK", 7)  # many blocks, some of them straddling sequences
+    for got, want in zip(arrays_of(everything()), arrays_of(reference)):
+        np.testing.assert_array_equal(got, want)
+    alone = [bnbw.analyze(p, k, order, 3) for p, k in zip(parts, knots)]
+    for level in range(4):
+        packed = np.concatenate([coeffs[level] for coeffs in alone])
+        np.testing.assert_array_equal(packed, reference[1][level])
+
+
+def arrays_of(nested):
+    """Arrays of a nested tuple/list, in order."""
+    if isinstance(nested, np.ndarray):
+        return [nested]
+    return [array for item in nested for array in arrays_of(item)]
+
+
+def test_analyze_then_synthesize_build_the_operators_once_and_notice_changed_knots():
+    values = np.sort(np.random.default_rng(6).random(300))
+    knots = bnbw.hartley_judd(values)
+    coeffs = bnbw.analyze(values, knots)
+    built = bnbw._as_basis(knots, 4, 3)
+    assert bnbw._as_basis(knots, 4, 3) is built  # synthesize reuses analyze's operators
+    np.testing.assert_allclose(bnbw.synthesize(coeffs, knots), values, rtol=0, atol=1e-12)
+    other = bnbw.hartley_judd(np.sort(np.random.default_rng(7).random(300)))
+    knots[:] = other  # changed in place: the operators of the new knots, not the old ones
+    assert bnbw._as_basis(knots, 4, 3) is not built
+    np.testing.assert_array_equal(bnbw.synthesize(coeffs, knots), bnbw.synthesize(coeffs, other.copy()))
+    assert bnbw._as_basis(knots, 4, 2) is not bnbw._as_basis(knots, 4, 3)  # other levels, other operators
+
+
 def test_transform_is_linear():
     rng = np.random.default_rng(5)
     values = np.sort(rng.random(300))

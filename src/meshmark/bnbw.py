@@ -335,7 +335,7 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         nearby = [coarse[coarse_knot + j] for j in range(1 - degree, degree + 1)]
         alpha = [np.ones(b1 - b0)]
         for r in range(1, degree + 1):
-            x = fine[fine_knot + r]
+            x = fine[b0 + r:b1 + r] if len(ends) == 1 else fine[fine_knot + r]
             grown = [None] * (r + 1)
             for position, rho in enumerate(range(1 - r, 1)):
                 left = nearby[rho + degree - 1]
