@@ -722,6 +722,8 @@ def read_back(result, written, path, *, warn_only=False):
     vertices, faces = result._original
     if not len(faces) and not schemes.get(result.record["scheme"]).blind:
         return  # a point cloud: no surface for the rays; detect says so when it is asked
+    if written.faces is not faces and np.array_equal(written.faces, faces):
+        written.faces = faces  # the same faces: the parsed copy need not be held through detection
     detection = detect((written.vertices, written.faces), (vertices, faces), result._key, record=result.record,
                        registration=False, _prepared=result._prepared if _reusable(result, vertices, faces) else None)
     lost = detection.ber > READ_BACK_LOST_BER if detection.ber is not None else not detection.detected

@@ -67,11 +67,16 @@ class Surface:
         if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
             raise ParameterError("ray casting needs a mesh with triangle faces; this one has none")
         self.origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=float)
-        self.vertices = vertices - self.origin  # float64, shifted
+        self._given = vertices  # shifted on first use (`vertices`): the on-ray hits need no copy
         self.faces = faces
         self._scene = None  # built on first use: uploading geometry to embree is slow
         self._tree = None
         self._incidence = None
+
+    @cached_property
+    def vertices(self):
+        """The vertices shifted by `origin`, float64, (n, 3)."""
+        return self._given - self.origin
 
     def _corners(self, triangle):
         return self.vertices[self.faces[triangle]]
@@ -184,14 +189,15 @@ class Surface:
         hits exactly, with no acceleration structure. Returns distances from the centre (NaN
         where the fan is missed).
         """
-        centre = np.asarray(centre, dtype=float) - self.origin
+        given_centre = np.asarray(centre, dtype=float)
+        centre = given_centre - self.origin
         offset = np.asarray(targets, dtype=float) - self.origin - centre
         rho = np.linalg.norm(offset, axis=1)
         unit = offset / np.where(rho > 0, rho, 1.0)[:, None]
         vertex_of_target = np.asarray(vertex_of_target)
         # A suspect vertex on its target's ray (a copy moved only along the rays, as embedding
         # moves it) is where that ray meets its fan: its distance along the ray is the hit.
-        along, off_ray = _along_ray(self.vertices, vertex_of_target, centre, unit)
+        along, off_ray = _along_ray(self._given, vertex_of_target, given_centre, unit)
         on_ray = (rho > 0) & (off_ray <= ON_RAY * rho)
         result = np.where(on_ray, along, np.nan)
         rest = np.flatnonzero(~on_ray & (rho > 0))
@@ -199,7 +205,7 @@ class Surface:
             return result
         # Each suspect vertex's coordinates and the ray of its target beside them, (n, 6) (zero
         # rays, never a hit, for the others): one gather per corner fetches both.
-        table = np.zeros((len(self.vertices), 6))
+        table = np.zeros((len(self._given), 6))
         table[:, :3] = self.vertices
         table[vertex_of_target[rest], 3:] = unit[rest]
         faces = self.faces

@@ -273,6 +273,7 @@ def _checked(out_path, fmt, pieces, check):
     if check is None:
         return pieces
     data = b"".join(pieces)  # from the pieces' buffers: no copy of each first
+    del pieces  # what only they held (new vertex records) is not kept through the check
     mesh = _FORMAT_MODULES[fmt].load(out_path, data)
     check_loaded(out_path, mesh)
     check(mesh)
