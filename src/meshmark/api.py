@@ -124,7 +124,7 @@ class EmbedResult:
     # read-back's detection would compute again to the bit.
     _prepared: tuple | None = field(default=None, repr=False)
 
-    def save(self, path, *, force=False, allow_float32=False, record_path=None, verify=True):
+    def save(self, path, *, force=False, allow_float32=False, record_path=None, verify=True, last=False):
         """Write the watermarked mesh (only positions change) and its record.
 
         Returns the record's path. Refuses to overwrite the input, and an existing output unless
@@ -132,7 +132,10 @@ class EmbedResult:
         far below the watermark (under a tenth of its RMS displacement), else refused unless
         ``allow_float32`` (then with a warning). With ``verify`` the watermark is read back from
         the bytes about to be written, and nothing is written when it does not read back
-        (:func:`read_back`); a weak read-back is a warning.
+        (:func:`read_back`); a weak read-back is a warning. With ``last`` (no other save of this
+        result follows, as in the command line) the input file's bytes are released once the
+        output is encoded, before the read-back: this result cannot keep the input's other
+        content in a later save.
         """
         path = Path(path)
         record_path = Path(record_path) if record_path else record_path_for(path)
@@ -148,7 +151,7 @@ class EmbedResult:
         if record_path.exists() and not _looks_like_record(record_path):
             raise MeshFileError(record_path, "exists and is not a meshmark record; refusing to overwrite it even with --force")
         started = time.perf_counter()
-        pieces = self.encode(path, force=force, allow_float32=allow_float32, verify=verify)
+        pieces = self.encode(path, force=force, allow_float32=allow_float32, verify=verify, last=last)
         # One unit, the record first (io.atomic): never a mesh without its record, or beside another's.
         with Transaction([record_path, path], replace=force) as transaction:
             self.stage(transaction, path, record_path, pieces)
@@ -157,7 +160,7 @@ class EmbedResult:
         self.timing["total"] = sum(self.timing.get(k, 0.0) for k in ("prepare", "embed", "measure", "save"))
         return record_path
 
-    def encode(self, path, *, force=False, allow_float32=False, verify=True):
+    def encode(self, path, *, force=False, allow_float32=False, verify=True, last=False):
         """The bytes of the watermarked mesh as `save` writes them to `path`, after its checks
         of the output (an existing file, the input, float32, the read-back), as a list of pieces."""
         path = Path(path)
@@ -168,6 +171,8 @@ class EmbedResult:
         check = None
         if verify and self._key is not None and self._original is not None:
             def check(written):
+                if last and self.source is not None:
+                    self.source._source = None  # the output is encoded: the input's bytes are not needed
                 started = time.perf_counter()
                 read_back(self, written, path, warn_only=accepted)
                 self.timing["read_back"] = time.perf_counter() - started
@@ -722,8 +727,12 @@ def read_back(result, written, path, *, warn_only=False):
     vertices, faces = result._original
     if not len(faces) and not schemes.get(result.record["scheme"]).blind:
         return  # a point cloud: no surface for the rays; detect says so when it is asked
+    # Parsed arrays equal to ones held already (double precision output, the same faces) need not
+    # be held twice through the detection.
     if written.faces is not faces and np.array_equal(written.faces, faces):
-        written.faces = faces  # the same faces: the parsed copy need not be held through detection
+        written.faces = faces
+    if written.vertices is not result.vertices and np.array_equal(written.vertices, result.vertices):
+        written.vertices = result.vertices
     detection = detect((written.vertices, written.faces), (vertices, faces), result._key, record=result.record,
                        registration=False, _prepared=result._prepared if _reusable(result, vertices, faces) else None)
     lost = detection.ber > READ_BACK_LOST_BER if detection.ber is not None else not detection.detected

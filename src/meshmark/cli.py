@@ -362,7 +362,7 @@ def _embed_one(input_path, output, secret, message, bits, scheme, params, record
         advance("embed")
         result = api.embed(mesh, secret, message=message, bits=bits, scheme=scheme, **params)
         advance("save")
-        written = result.save(output, force=force, allow_float32=allow_float32, record_path=record_path)
+        written = result.save(output, force=force, allow_float32=allow_float32, record_path=record_path, last=True)
     if as_json:
         _print_json({"output": output, "record_path": str(written), **result.to_dict()})
         return

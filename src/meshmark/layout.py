@@ -111,8 +111,8 @@ class Layout:
         self.n = len(vertices)
         self.diagonal = bbox_diagonal(vertices)
         self.centre, self._area_vectors = _centroid_and_area_vectors(vertices, faces)
-        self.offsets = vertices - self.centre
-        self.rho = np.linalg.norm(self.offsets, axis=1)
+        self._offsets = vertices - self.centre
+        self.rho = np.linalg.norm(self._offsets, axis=1)
         if not (np.isfinite(self.diagonal) and np.all(np.isfinite(self.rho))):
             raise ParameterError("coordinates are too large: vertex norms overflow double precision")
         # Only vertices on the surface carry the mark (files may hold unreferenced ones).
@@ -158,6 +158,12 @@ class Layout:
         self.slot_bounds = np.concatenate([[0], np.cumsum(self.bases.detail_lengths)])
 
     @property
+    def offsets(self):
+        """``vertices - centre``, (n, 3): kept until `rays` are made from it, then made again
+        when asked for (the same values), so a layout does not hold both."""
+        return self._offsets if self._offsets is not None else self.vertices - self.centre
+
+    @property
     def n_slots(self):
         return int(self.slot_bounds[-1])
 
@@ -176,8 +182,12 @@ class Layout:
     @functools.cached_property
     def rays(self):
         """Unit direction from the centre through each vertex, (n, 3) (zero where none)."""
+        offsets, self._offsets = self.offsets, None
+        if len(self.used) == self.n:  # everything used: divide in place
+            offsets /= self.rho[:, None]
+            return offsets
         rays = np.zeros_like(self.vertices)
-        rays[self.used] = self.offsets[self.used] / self.rho[self.used, None]
+        rays[self.used] = offsets[self.used] / self.rho[self.used, None]
         return rays
 
     @functools.cached_property
