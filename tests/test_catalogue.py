@@ -33,7 +33,7 @@ def names(catalogue):
 
 def test_build_indexes_every_file_with_its_hashes_and_finds_a_moved_renamed_copy(built, parts, tmp_path):
     assert names(built) == [f"part{s}.ply" for s in range(4)] and built.last_update.computed == 4
-    assert built.signatures.shape == (4, 79, 40) and built.signatures.dtype == np.uint8
+    assert built.signatures.shape == (4, 127, 28) and built.signatures.dtype == np.uint8
     leak = tmp_path / "leak_0042.obj"
     mesh = io.load_mesh(parts / "part2.ply")
     io.write_mesh(leak, *attacks.apply("noise:0.002+similarity+reorder", mesh.vertices, mesh.faces, seed=1))

@@ -50,7 +50,7 @@ def test_a_mesh_without_area_is_refused():
 def test_the_signature_ignores_rotation_scale_translation_order_and_format(blob, tmp_path):
     vertices, faces = blob
     stored = sg.describe(vertices, faces, SPEC)
-    assert stored.shape == (SPEC.parts, SPEC.size) == (79, 40)
+    assert stored.shape == (SPEC.parts, SPEC.size) == (127, 28)
     assert np.allclose(stored.sum(axis=1), 1.0) and np.all(stored >= 0)
     moved = attacks.apply("similarity:scale=7+reorder", vertices, faces, seed=5)
     assert distance(sg.describe_suspect(*moved, SPEC), stored) < 0.02
@@ -94,7 +94,7 @@ def test_an_attacked_renamed_copy_of_a_shared_mesh_finds_its_original_first():
 def test_stored_bytes_round_trip_to_within_their_rounding(blob):
     signature = sg.describe(*blob, SPEC)
     stored = sg.encode(signature)
-    assert stored.dtype == np.uint8 and stored.nbytes == 79 * 40
+    assert stored.dtype == np.uint8 and stored.nbytes == 127 * 28
     assert np.abs(sg.decode(stored) - np.sqrt(signature)).max() <= 0.5 / 255 + 1e-7
 
 

@@ -32,7 +32,7 @@ is a set of spherical-harmonic shape descriptors of the whole surface and of its
    falls between the stored ones.
 
 A signature is ``1 + directions * len(fractions)`` descriptors; :func:`encode` stores the
-square roots in one byte each (79 x 40 = 3,160 bytes with the defaults).
+square roots in one byte each (127 x 28 = 3,556 bytes with the defaults).
 
 Examples
 --------
@@ -43,7 +43,7 @@ Examples
 >>> spec = SignatureSpec()
 >>> stored = encode(describe(vertices, faces, spec))
 >>> stored.shape, stored.dtype
-((79, 40), dtype('uint8'))
+((127, 28), dtype('uint8'))
 >>> moved = attacks.apply("similarity+reorder", vertices, faces, seed=3)
 >>> query = describe_suspect(*moved, spec)
 >>> float(nearest_part_distances(query, stored[None])[0]) < 0.02
@@ -115,10 +115,10 @@ class SignatureSpec:
 
     descriptor: str = "sh"
     points: int = 4096
-    directions: int = 26
-    fractions: tuple = (0.5, 0.65, 0.8)
-    shells: tuple = (0.5, 0.8, 1.1, 1.5)
-    degrees: int = 8
+    directions: int = 42
+    fractions: tuple = (0.55, 0.7, 0.85)
+    shells: tuple = (0.6, 1.0, 1.4)
+    degrees: int = 7
     bins: int = 40
 
     def __post_init__(self):
