@@ -497,6 +497,13 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     for given, mesh in ((suspect, suspect_mesh), (original, original_mesh)):
         if isinstance(given, (str, os.PathLike)) and mesh.source is not None:
             mesh.source._source = None  # the file's bytes, kept for writing it back, which detection never does
+    if (original_mesh is not None and suspect_mesh.faces is not original_mesh.faces
+            and suspect_mesh.faces.shape == original_mesh.faces.shape
+            and np.array_equal(suspect_mesh.faces, original_mesh.faces)):
+        # The same faces (an unattacked, noised, smoothed copy): one array, not two.
+        suspect_mesh.faces = original_mesh.faces
+        if suspect_mesh.source is not None and isinstance(suspect, (str, os.PathLike)):
+            suspect_mesh.source.faces = original_mesh.faces
     record, where = _find_record(record, suspect_mesh)
     chosen = schemes.get(record["scheme"] if record else (scheme or schemes.DEFAULT))
     _check_inputs(chosen, suspect_mesh, original_mesh)

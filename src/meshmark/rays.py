@@ -206,14 +206,16 @@ class Surface:
         # Each suspect vertex's coordinates and the ray of its target beside them, (n, 6) (zero
         # rays, never a hit, for the others): one gather per corner fetches both.
         table = np.zeros((len(self._given), 6))
-        table[:, :3] = self.vertices
+        table[:, :3] = self.__dict__.get("vertices", self._given)  # shifted here, not kept twice
+        if "vertices" not in self.__dict__:
+            table[:, :3] -= self.origin
         table[vertex_of_target[rest], 3:] = unit[rest]
         faces = self.faces
         if len(rest) < len(rho):  # only the fans of the remaining vertices
-            wanted = np.zeros(len(self.vertices), dtype=bool)
+            wanted = np.zeros(len(self._given), dtype=bool)
             wanted[vertex_of_target[rest]] = True
             faces = faces[wanted[faces[:, 0]] | wanted[faces[:, 1]] | wanted[faces[:, 2]]]
-        distance = np.full(len(self.vertices), np.nan)
+        distance = np.full(len(self._given), np.nan)
         for start in range(0, len(faces), _FAN_CHUNK):
             rows = np.ascontiguousarray(faces[start : start + _FAN_CHUNK].T)
             gathered = [np.take(table, corner, axis=0).T for corner in rows]
