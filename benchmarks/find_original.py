@@ -298,42 +298,57 @@ def retrieval(args):
     work.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     names = [p.name for p in originals()]
-    print(f"building {args.distractors} distractors (far){' and ' + str(args.near) + ' near variants' if args.near else ''} ...", file=sys.stderr)
-    bases = load_bases()
-    far = make_distractors(bases, args.distractors, "far")
-    near = make_distractors(bases, args.near, "near", seed=4048) if args.near else []
-    print("attacking copies ...", file=sys.stderr)
-    queries = list(attacked_copies(args.seeds))
-    meshes = [(p.name, m.vertices, m.faces) for p in originals() for m in [io.load_mesh(p)]]
+    made = {}
+
+    def inputs():
+        """The distractors, near variants, attacked copies and originals, made once and only when
+        a signature is not cached."""
+        if not made:
+            print(f"building {args.distractors} distractors (far){' and ' + str(args.near) + ' near variants' if args.near else ''} ...", file=sys.stderr)
+            bases = load_bases()
+            made["far"] = make_distractors(bases, args.distractors, "far")
+            made["near"] = make_distractors(bases, args.near, "near", seed=4048) if args.near else []
+            print("attacking copies ...", file=sys.stderr)
+            made["queries"] = list(attacked_copies(args.seeds))
+            made["originals"] = [(p.name, m.vertices, m.faces) for p in originals() for m in [io.load_mesh(p)]]
+        return made
+
+    queries = query_labels(args.seeds)
     rows = {}
     for label, spec in SIGNATURES.items():
         key = json.dumps(spec.to_dict(), sort_keys=True)
         tag = f"sig-{hashlib.sha256(key.encode()).hexdigest()[:12]}-{args.distractors}-{args.near}-{args.seeds}"
         t = time.perf_counter()
         data = _cached(work, tag, lambda: {
-            "originals": sg.encode(_signatures(meshes, spec, sg.describe)),
-            "far": sg.encode(_signatures(far, spec, sg.describe)).reshape(len(far), spec.parts, spec.size),
-            "near": sg.encode(_signatures(near, spec, sg.describe)).reshape(len(near), spec.parts, spec.size),
-            "queries": np.array([sg.describe_suspect(v, f, spec) for _, _, v, f in queries], dtype=np.float32),
+            "originals": sg.encode(_signatures(inputs()["originals"], spec, sg.describe)),
+            "far": sg.encode(_signatures(inputs()["far"], spec, sg.describe)).reshape(args.distractors, spec.parts, spec.size),
+            "near": sg.encode(_signatures(inputs()["near"], spec, sg.describe)).reshape(args.near, spec.parts, spec.size),
+            "queries": np.array([sg.describe_suspect(v, f, spec) for _, _, v, f in inputs()["queries"]], dtype=np.float32),
         }, near=args.near)
         print(f"{label}: signatures in {time.perf_counter() - t:.0f} s", file=sys.stderr)
-        rows[label] = _rank(data, names, far, near, queries, spec, refine=label in REFINED)
+        rows[label] = _rank(data, names, args.distractors, args.near, queries, spec, refine=label in REFINED)
     _print_retrieval(rows, queries, args)
     print(f"\n({time.perf_counter() - started:.0f} s; {platform.machine()}, {platform.python_version()})")
 
 
+def query_labels(seeds, extra=True):
+    """``(name, attack label)`` of :func:`attacked_copies`, in its order, without attacking."""
+    table = dict(ATTACKS, **(EXTRA_ATTACKS if extra else {}))
+    return [(path.name, label) for path in originals() for label in table for _ in range(seeds)]
+
+
 def _rank(data, names, far, near, queries, spec, refine):
-    """For each query, the rank of its original (or a same-shape twin) against originals plus
-    far distractors, and against originals plus near variants."""
+    """For each query (``(name, attack)``), the rank of its original (or a same-shape twin)
+    against originals plus ``far`` distractors, and against originals plus ``near`` variants
+    (counts)."""
     out = {}
     for set_name, distractors in (("far", far), ("near", near)):
-        if set_name == "near" and not len(distractors):
+        if set_name == "near" and not distractors:
             continue
-        stored = np.concatenate([data["originals"], data[set_name]]) if len(distractors) else data["originals"]
-        labels = names + [label for label, _, _ in distractors]
+        stored = np.concatenate([data["originals"], data[set_name]]) if distractors else data["originals"]
         norms = sg.squared_norms(stored)
         ranks, times = [], []
-        for (name, attack, _, _), query in zip(queries, data["queries"]):
+        for (name, attack), query in zip(queries, data["queries"]):
             t = time.perf_counter()
             d = sg.nearest_part_distances(query, stored, norms).astype(float)
             if refine:
@@ -349,7 +364,7 @@ def _rank(data, names, far, near, queries, spec, refine):
 
 
 def _print_retrieval(rows, queries, args):
-    attacks_seen = list(dict.fromkeys(a for _, a, _, _ in queries))
+    attacks_seen = list(dict.fromkeys(a for _, a in queries))
     issue = [a for a in attacks_seen if a in ATTACKS]
     for set_name, title in (("far", f"17 originals + {args.distractors} distractors"),
                             ("near", f"17 originals + {args.near} near variants")):
@@ -429,15 +444,17 @@ def identification(args):
         io.write_mesh(leak, vertices, faces)
         truth[leak.name] = (name, attack)
         n += 1
-    for i, (name, attack, vertices, faces) in enumerate(attacked_copies(1, extra=False)):
-        if attack == "noise 0.3 %":  # unmarked copies: nobody's watermark is in them
-            leak = work / "unmarked" / f"copy_{i:04d}.ply"
-            io.write_mesh(leak, vertices, faces)
-            truth[leak.name] = (None, "unmarked, " + attack)
+    for i, path in enumerate(paths):  # unmarked copies: nobody's watermark is in them
+        mesh = io.load_mesh(path)
+        vertices, faces = attacks.apply(ATTACKS["noise 0.3 %"] + "+similarity+reorder", mesh.vertices, mesh.faces, seed=i)
+        leak = work / "unmarked" / f"copy_{i:04d}.ply"
+        io.write_mesh(leak, vertices, faces)
+        truth[leak.name] = (None, "unmarked, noise 0.3 %")
     rows = {}
     for folder in ("found", "unmarked"):
         code, out, seconds = meshmark_cli("detect", work / folder, "--catalogue", work / "catalogue.mmi", "--key", KEY,
-                                          "--record", work / "marked", "--jobs", args.jobs, "--json")
+                                          "--record", work / "marked", "--jobs", args.jobs, "--json",
+                                          "--candidates", args.candidates)
         report = json.loads(out)
         for failure in report["failures"]:
             print(f"failed: {failure['error']}")
@@ -454,7 +471,7 @@ def identification(args):
                 row["p"].append(result["p_false_positive"])
         print(f"meshmark detect {folder}/ --catalogue: {seconds:.0f} s for {len(report['results'])} suspects")
     print(f"\n{len(paths)} originals watermarked ({', '.join(f'{k}: {v} bits' for k, v in bits.items() if v != 64) or 'all 64 bits'}), "
-          f"{args.distractors} distractor files in the index, --candidates 5, --false-alarm 1e-6\n")
+          f"{args.distractors} distractor files in the index, --candidates {args.candidates}, --false-alarm 1e-6\n")
     print("| copies | right original | its twin | wrong original | none | largest corrected p | detections run (mean) | seconds per suspect (median) |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for attack, row in rows.items():
@@ -484,6 +501,13 @@ def attacked_marked(folder, seeds):
 # --------------------------------------------------------------------------- scale
 
 
+def _cpu_seconds():
+    """CPU time of this process and of its finished children (worker processes): on a shared
+    machine the wall time also counts the waits for a core."""
+    usage = os.times()
+    return usage.user + usage.system + usage.children_user + usage.children_system
+
+
 def scale(args):
     """Build time at several catalogue sizes, query time and index size at 10^5 originals."""
     from meshmark import batch
@@ -499,17 +523,18 @@ def scale(args):
         if not path.is_file():
             io.write_mesh(path, *demo_mesh(subdivisions=2, seed=100_000 + i))
     files = sorted(meshes.iterdir())
-    print(f"| originals | build (s) | per original (ms) | index size (bytes per original) |")
-    print("|---:|---:|---:|---:|")
+    print("| originals | build (s) | per original (ms) | build CPU (s) | CPU per original (ms) | index size (bytes per original) |")
+    print("|---:|---:|---:|---:|---:|---:|")
     largest = None
     for size in sizes:
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), _cpu_seconds()
         with batch.make_executor("processes", workers=args.jobs) if args.jobs > 1 else batch.make_executor("serial") as executor:
             catalogue = Catalogue.build(files[:size], executor=executor)
-        seconds = time.perf_counter() - started
+        seconds, cpu = time.perf_counter() - started, _cpu_seconds() - cpu
         catalogue.save(work / f"c{size}.mmi")
         per = os.path.getsize(work / f"c{size}.mmi") / size
-        print(f"| {size:,} | {seconds:.1f} | {1000 * seconds / size:.1f} | {per:,.0f} |", flush=True)
+        print(f"| {size:,} | {seconds:.1f} | {1000 * seconds / size:.1f} | {cpu:.1f} | {1000 * cpu / size:.1f} | {per:,.0f} |",
+              flush=True)
         largest = catalogue
     # 10^5 originals: the real signatures, perturbed, under realistic paths.
     rng = np.random.default_rng(5)
@@ -554,6 +579,7 @@ def main():
     i.add_argument("--distractors", type=int, default=1200)
     i.add_argument("--seeds", type=int, default=1)
     i.add_argument("--jobs", type=int, default=2)
+    i.add_argument("--candidates", type=int, default=5)
     i.set_defaults(run=identification)
     s = sub.add_parser("scale")
     s.add_argument("--work", required=True)
