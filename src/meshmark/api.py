@@ -120,8 +120,11 @@ class EmbedResult:
     # For reading the mark back from the file as written (save(verify=True)); never saved.
     _key: object = field(default=None, repr=False)
     _original: tuple | None = field(default=None, repr=False)
+    # What embedding computed of the original (the welded mesh, the scheme's layout), which the
+    # read-back's detection would compute again to the bit.
+    _prepared: tuple | None = field(default=None, repr=False)
 
-    def save(self, path, *, force=False, allow_float32=False, record_path=None, verify=True):
+    def save(self, path, *, force=False, allow_float32=False, record_path=None, verify=True, last=False):
         """Write the watermarked mesh (only positions change) and its record.
 
         Returns the record's path. Refuses to overwrite the input, and an existing output unless
@@ -129,7 +132,10 @@ class EmbedResult:
         far below the watermark (under a tenth of its RMS displacement), else refused unless
         ``allow_float32`` (then with a warning). With ``verify`` the watermark is read back from
         the bytes about to be written, and nothing is written when it does not read back
-        (:func:`read_back`); a weak read-back is a warning.
+        (:func:`read_back`); a weak read-back is a warning. With ``last`` (no other save of this
+        result follows, as in the command line) the input file's bytes are released once the
+        output is encoded, before the read-back: this result cannot keep the input's other
+        content in a later save.
         """
         path = Path(path)
         record_path = Path(record_path) if record_path else record_path_for(path)
@@ -144,14 +150,17 @@ class EmbedResult:
             raise MeshFileError(record_path, "its folder does not exist")
         if record_path.exists() and not _looks_like_record(record_path):
             raise MeshFileError(record_path, "exists and is not a meshmark record; refusing to overwrite it even with --force")
-        pieces = self.encode(path, force=force, allow_float32=allow_float32, verify=verify)
+        started = time.perf_counter()
+        pieces = self.encode(path, force=force, allow_float32=allow_float32, verify=verify, last=last)
         # One unit, the record first (io.atomic): never a mesh without its record, or beside another's.
         with Transaction([record_path, path], replace=force) as transaction:
             self.stage(transaction, path, record_path, pieces)
             _publish(transaction, path)
+        self.timing["save"] = time.perf_counter() - started  # the read-back included
+        self.timing["total"] = sum(self.timing.get(k, 0.0) for k in ("prepare", "embed", "measure", "save"))
         return record_path
 
-    def encode(self, path, *, force=False, allow_float32=False, verify=True):
+    def encode(self, path, *, force=False, allow_float32=False, verify=True, last=False):
         """The bytes of the watermarked mesh as `save` writes them to `path`, after its checks
         of the output (an existing file, the input, float32, the read-back), as a list of pieces."""
         path = Path(path)
@@ -161,7 +170,12 @@ class EmbedResult:
             allow_float32 = True  # the rounding is far below the mark, or accepted
         check = None
         if verify and self._key is not None and self._original is not None:
-            check = lambda written: read_back(self, written, path, warn_only=accepted)  # noqa: E731
+            def check(written):
+                if last and self.source is not None:
+                    self.source._source = None  # the output is encoded: the input's bytes are not needed
+                started = time.perf_counter()
+                read_back(self, written, path, warn_only=accepted)
+                self.timing["read_back"] = time.perf_counter() - started
         check_target(path, force=force, source=self.source.path if self.source is not None else None)
         if self.source is not None:
             return io.encode_mesh(self.source, self.vertices, path, allow_float32=allow_float32, check=check)
@@ -235,14 +249,15 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
         embedding = chosen.embed(welded.vertices, welded.faces, key, payload.bits, **params)
     except ParameterError as error:
         raise ParameterError(f"{source.name}: {error}") from None
-    vertices = embedding.vertices[welded.inverse]
+    # Every file vertex its welded vertex's position (no copy when nothing was welded).
+    vertices = embedding.vertices if len(welded.vertices) == len(source.vertices) else embedding.vertices[welded.inverse]
     embedded = time.perf_counter()
     distortion = {"rms": metrics.vertex_rmse(source.vertices, vertices), "psnr": metrics.psnr(source.vertices, vertices)}
     _check_precision(source, distortion["rms"], embedding.params.get("strength"))
     notes = []
     if measure and len(source.faces):
-        try:  # one surface sampling serves both distances
-            surface = metrics.distortion(source.vertices, source.faces, vertices, source.faces)
+        try:  # from what embedding knows: the same faces, vertices moved a little (welded: whole fans)
+            surface = metrics.moved_distortion(welded.vertices, embedding.vertices, welded.faces)
             distortion["mrms"], distortion["hausdorff"] = surface["mrms"], surface["hausdorff"]
         except metrics.Unmeasurable as error:  # within a stated memory bound, or not at all
             notes.append(f"{source.name}: {error}")
@@ -267,7 +282,7 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
         "total": measured - started,
         **{f"scheme_{k}": v for k, v in embedding.info.get("timing", {}).items()},
     }
-    info = {k: v for k, v in embedding.info.items() if k not in ("timing", "centroid")}
+    info = {k: v for k, v in embedding.info.items() if k not in ("timing", "centroid", "layout")}
     info["welded_vertices"] = len(welded.vertices)
     if notes:
         info["notes"] = notes
@@ -279,7 +294,7 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
                 f"{payloads.MIN_SLOTS_PER_BIT} of the mesh's {info['slots']} slots each; this mesh carries "
                 f"messages of at most {info['capacity']['max_message_bytes']} bytes")
     return EmbedResult(vertices, source.faces, record, distortion, info, timing, source.source, key,
-                       (source.vertices, source.faces))
+                       (source.vertices, source.faces), (welded, embedding.info.get("layout")))
 
 
 @dataclass
@@ -442,7 +457,7 @@ def embed_within_mrms(mesh, key, mrms, *, tolerance=0.03, attempts=8, stats=None
 
 
 def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEFAULT_FALSE_ALARM,
-           registration=True, scheme=None, detector=None, progress=None) -> Detection:
+           registration=True, scheme=None, detector=None, progress=None, _prepared=None) -> Detection:
     """Decide whether ``suspect`` carries the watermark that ``key`` put in ``original``.
 
     Parameters
@@ -479,13 +494,27 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     key = as_key(key)
     suspect_mesh = _as_mesh(suspect, "suspect")
     original_mesh = _as_mesh(original, "original") if original is not None else None
+    for given, mesh in ((suspect, suspect_mesh), (original, original_mesh)):
+        if isinstance(given, (str, os.PathLike)) and mesh.source is not None:
+            mesh.source._source = None  # the file's bytes, kept for writing it back, which detection never does
+    if (original_mesh is not None and suspect_mesh.faces is not original_mesh.faces
+            and suspect_mesh.faces.shape == original_mesh.faces.shape
+            and np.array_equal(suspect_mesh.faces, original_mesh.faces)):
+        # The same faces (an unattacked, noised, smoothed copy): one array, not two.
+        suspect_mesh.faces = original_mesh.faces
+        if suspect_mesh.source is not None and isinstance(suspect, (str, os.PathLike)):
+            suspect_mesh.source.faces = original_mesh.faces
     record, where = _find_record(record, suspect_mesh)
     chosen = schemes.get(record["scheme"] if record else (scheme or schemes.DEFAULT))
     _check_inputs(chosen, suspect_mesh, original_mesh)
-    notes = _verify(record, where, key, chosen, original_mesh)
+    # The read-back's record was made from this very original a moment ago: its hash needs no check.
+    notes = _verify(record, where, key, chosen, original_mesh if _prepared is None else None)
     if record is not None and where is not None and _record_is_beside(where, suspect_mesh):
         notes += _pair_mismatch(record, where, suspect_mesh)
-    welded = Welded.of(original_mesh.vertices, original_mesh.faces) if original_mesh else None
+    # _prepared: the welded original and its layout, as embedding made them (the read-back).
+    welded, layout = _prepared if _prepared is not None else (None, None)
+    if welded is None and original_mesh:
+        welded = Welded.of(original_mesh.vertices, original_mesh.faces)
     params, kind, channels = _payload_settings(record, chosen, key, welded)
     n_bits = channels.total
     # A key payload is known whole; of a message payload only the pilot is (see payload.py).
@@ -512,7 +541,8 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
         try:
             extraction = chosen.extract(pose_vertices, pose_faces,
                                         welded.vertices if welded else None, welded.faces if welded else None,
-                                        key, n_bits, params, expected_bits=expected, options=detector)
+                                        key, n_bits, params, expected_bits=expected, options=detector,
+                                        **({"layout": layout} if layout is not None else {}))
         except ParameterError as error:  # the parameters are the record's: name it (or the suspect)
             raise ParameterError(f"{where or suspect_mesh.name}: {error}") from None
         if seams_cancelled is not None:
@@ -730,8 +760,14 @@ def read_back(result, written, path, *, warn_only=False):
     vertices, faces = result._original
     if not len(faces) and not schemes.get(result.record["scheme"]).blind:
         return  # a point cloud: no surface for the rays; detect says so when it is asked
+    # Parsed arrays equal to ones held already (double precision output, the same faces) need not
+    # be held twice through the detection.
+    if written.faces is not faces and np.array_equal(written.faces, faces):
+        written.faces = faces
+    if written.vertices is not result.vertices and np.array_equal(written.vertices, result.vertices):
+        written.vertices = result.vertices
     detection = detect((written.vertices, written.faces), (vertices, faces), result._key, record=result.record,
-                       registration=False)
+                       registration=False, _prepared=result._prepared if _reusable(result, vertices, faces) else None)
     lost = detection.ber > READ_BACK_LOST_BER if detection.ber is not None else not detection.detected
     p_text = (f"p = {statistics.format_p_value(detection.p_false_positive)}"
               + (f", bit error rate {detection.ber:.2f}" if detection.ber is not None else ""))
@@ -749,6 +785,18 @@ def read_back(result, written, path, *, warn_only=False):
     elif detection.ber is not None and detection.ber > READ_BACK_WARNING_BER:
         warnings.warn(f"{path}: the watermark reads back from the file as written, but weakly ({p_text}); "
                       "a stronger --strength or fewer bits would survive attacks better", UserWarning, stacklevel=4)
+
+
+def _reusable(result, vertices, faces):
+    """Whether what embedding computed of the original still describes it (the same arrays, the
+    record's parameters), so the read-back need not compute it again."""
+    welded, layout = result._prepared or (None, None)
+    if welded is None or layout is None:
+        return False
+    params = result.record["params"]
+    return (result._original[0] is vertices and result._original[1] is faces
+            and all(getattr(layout, name, None) == params.get(name) for name in ("level", "order"))
+            and len(layout.sections) + len(layout.skipped) == params.get("sections"))
 
 
 _NEARLY_FLAT = 1e-2  # thinnest / widest principal spread

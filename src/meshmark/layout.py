@@ -31,6 +31,7 @@ from .geometry import bbox_diagonal, corners, cross, length, unit_normals, verte
 from .smoothing import first_step, lazy_walks
 
 LAYOUTS = ("angle", "area")
+_FACE_CHUNK = 8_192
 
 
 def surface_centroid(vertices, faces):
@@ -42,18 +43,30 @@ def _centroid_and_area_vectors(vertices, faces):
     """The area-weighted centroid, and each face's cross product of two edges as a (3, m) array
     (None for a point cloud), which the readability test reuses instead of gathering again."""
     vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces)
     if len(faces) == 0:
         return vertices.mean(axis=0), None
-    a, b, c = corners(vertices, faces)
-    area_vectors = cross(b - a, c - a)
-    area = 0.5 * length(area_vectors)
+    m = len(faces)
+    area_vectors = np.empty((3, m))
+    area = np.empty(m)
+    running = np.zeros((3, 1))
+    coordinates = np.ascontiguousarray(vertices.T)
+    # In chunks of faces whose temporaries stay in cache, with the same arithmetic per face as
+    # on whole rows, so every value is the same to the bit. The weighted corners are summed in
+    # face order (as the sum over the rows of an (m, 3) array did before): a cumulative sum
+    # along each row, carried from chunk to chunk.
+    for start in range(0, m, _FACE_CHUNK):
+        chunk = slice(start, start + _FACE_CHUNK)
+        a, b, c = (np.take(coordinates, corner, axis=1) for corner in np.ascontiguousarray(faces[chunk].T))
+        vectors = area_vectors[:, chunk]
+        vectors[...] = cross(b - a, c - a)
+        area[chunk] = 0.5 * length(vectors)
+        weighted = (a + b + c) / 3.0 * area[chunk]
+        running = np.cumsum(np.concatenate([running, weighted], axis=1), axis=1)[:, -1:]
     total = area.sum()
     if not total > 0:
         return vertices[np.unique(faces)].mean(axis=0), area_vectors
-    # Summed in face order, as the sum over the rows of an (m, 3) array did before, so that the
-    # centre stays the same to the bit; a cumulative sum along each row does it 4 x faster.
-    weighted = (a + b + c) / 3.0 * area
-    return np.cumsum(weighted, axis=1)[:, -1] / total, area_vectors
+    return running[:, 0] / total, area_vectors
 
 
 def section_grid(count):
@@ -98,8 +111,8 @@ class Layout:
         self.n = len(vertices)
         self.diagonal = bbox_diagonal(vertices)
         self.centre, self._area_vectors = _centroid_and_area_vectors(vertices, faces)
-        self.offsets = vertices - self.centre
-        self.rho = np.linalg.norm(self.offsets, axis=1)
+        self._offsets = vertices - self.centre
+        self.rho = np.linalg.norm(self._offsets, axis=1)
         if not (np.isfinite(self.diagonal) and np.all(np.isfinite(self.rho))):
             raise ParameterError("coordinates are too large: vertex norms overflow double precision")
         # Only vertices on the surface carry the mark (files may hold unreferenced ones).
@@ -145,6 +158,12 @@ class Layout:
         self.slot_bounds = np.concatenate([[0], np.cumsum(self.bases.detail_lengths)])
 
     @property
+    def offsets(self):
+        """``vertices - centre``, (n, 3): kept until `rays` are made from it, then made again
+        when asked for (the same values), so a layout does not hold both."""
+        return self._offsets if self._offsets is not None else self.vertices - self.centre
+
+    @property
     def n_slots(self):
         return int(self.slot_bounds[-1])
 
@@ -163,14 +182,25 @@ class Layout:
     @functools.cached_property
     def rays(self):
         """Unit direction from the centre through each vertex, (n, 3) (zero where none)."""
+        offsets, self._offsets = self.offsets, None
+        if len(self.used) == self.n:  # everything used: divide in place
+            offsets /= self.rho[:, None]
+            return offsets
         rays = np.zeros_like(self.vertices)
-        rays[self.used] = self.offsets[self.used] / self.rho[self.used, None]
+        rays[self.used] = offsets[self.used] / self.rho[self.used, None]
         return rays
 
     @functools.cached_property
     def face_normals(self):
-        """Unit normals of the faces, (3, m) (zero for degenerate faces)."""
-        return unit_normals(self._area_vectors)
+        """Unit normals of the faces, (3, m) (zero for degenerate faces), made in place of the
+        faces' cross products, which nothing else needs (one (3, m) array less)."""
+        vectors, self._area_vectors = self._area_vectors, None
+        if vectors is None:  # a point cloud
+            return unit_normals(np.zeros((3, 0)))
+        size = length(vectors)
+        size[size == 0] = 1.0
+        vectors /= size
+        return vectors
 
     @functools.cached_property
     def vertex_normals(self):

@@ -26,6 +26,27 @@ _OFFSET = 1e-6
 # numpy's per-call cost, few enough that the temporaries stay in cache and memory stays bounded.
 _CHUNK = 65_536
 _RAY_CHUNK = 20_000
+_FAN_CHUNK = 8_192
+
+
+#: A suspect vertex within this share of its norm of its target's ray lies on that ray for
+#: `Surface.fan_hits` (rounding of a move along the ray is about 1e-16 of it).
+ON_RAY = 1e-12
+
+
+def _along_ray(vertices, index, centre, unit):
+    """Distance along each unit ray (k, 3) from ``centre`` of the vertex ``index`` of that ray, and
+    the vertex's distance from the ray, one coordinate at a time."""
+    along = np.zeros(len(index))
+    offsets = []
+    for axis in range(3):
+        w = np.take(vertices[:, axis], index) - centre[axis]
+        offsets.append(w)
+        along += w * unit[:, axis]
+    off = np.zeros(len(index))
+    for axis in range(3):
+        off += (offsets[axis] - along * unit[:, axis]) ** 2
+    return along, np.sqrt(off)
 
 
 class Surface:
@@ -46,11 +67,16 @@ class Surface:
         if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
             raise ParameterError("ray casting needs a mesh with triangle faces; this one has none")
         self.origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=float)
-        self.vertices = vertices - self.origin  # float64, shifted
+        self._given = vertices  # shifted on first use (`vertices`): the on-ray hits need no copy
         self.faces = faces
         self._scene = None  # built on first use: uploading geometry to embree is slow
         self._tree = None
         self._incidence = None
+
+    @cached_property
+    def vertices(self):
+        """The vertices shifted by `origin`, float64, (n, 3)."""
+        return self._given - self.origin
 
     def _corners(self, triangle):
         return self.vertices[self.faces[triangle]]
@@ -72,6 +98,11 @@ class Surface:
         dot products of ``d`` with ``w``, ``r`` and ``q`` (scalar triple products rearranged),
         so each ray costs three dot products instead of two cross products."""
         a, b, c = (np.take(self._coordinates, self._face_rows[k, triangle], axis=1) for k in range(3))
+        return self._terms_of(centre, a, b, c)
+
+    @staticmethod
+    def _terms_of(centre, a, b, c):
+        """`_terms` of the triangles with corners ``a, b, c`` ((3, k) rows)."""
         e1, e2, s = b - a, c - a, centre[:, None] - a
         q = cross(s, e1)
         return cross(e2, e1), cross(e2, s), q, dot(e2, q)
@@ -158,22 +189,45 @@ class Surface:
         hits exactly, with no acceleration structure. Returns distances from the centre (NaN
         where the fan is missed).
         """
-        centre = np.asarray(centre, dtype=float) - self.origin
+        given_centre = np.asarray(centre, dtype=float)
+        centre = given_centre - self.origin
         offset = np.asarray(targets, dtype=float) - self.origin - centre
         rho = np.linalg.norm(offset, axis=1)
-        # The ray of each suspect vertex, (3, n); zero (never a hit) for vertices without one.
-        directions = np.zeros((3, len(self.vertices)))
-        directions[:, vertex_of_target] = (offset / np.where(rho > 0, rho, 1.0)[:, None]).T
-        distance = np.full(len(self.vertices), np.nan)
-        for start in range(0, len(self.faces), _CHUNK):
-            chunk = slice(start, start + _CHUNK)
-            terms = self._terms(centre, chunk)
-            for vertex in self._face_rows[:, chunk]:
-                t = self._hits(terms, np.take(directions, vertex, axis=1))
+        unit = offset / np.where(rho > 0, rho, 1.0)[:, None]
+        vertex_of_target = np.asarray(vertex_of_target)
+        # A suspect vertex on its target's ray (a copy moved only along the rays, as embedding
+        # moves it) is where that ray meets its fan: its distance along the ray is the hit.
+        along, off_ray = _along_ray(self._given, vertex_of_target, given_centre, unit)
+        on_ray = (rho > 0) & (off_ray <= ON_RAY * rho)
+        result = np.where(on_ray, along, np.nan)
+        rest = np.flatnonzero(~on_ray & (rho > 0))
+        if not len(rest):
+            return result
+        # Each suspect vertex's coordinates and the ray of its target beside them, (n, 6) (zero
+        # rays, never a hit, for the others): one gather per corner fetches both.
+        table = np.zeros((len(self._given), 6))
+        table[:, :3] = self.__dict__.get("vertices", self._given)  # shifted here, not kept twice
+        if "vertices" not in self.__dict__:
+            table[:, :3] -= self.origin
+        table[vertex_of_target[rest], 3:] = unit[rest]
+        faces = self.faces
+        if len(rest) < len(rho):  # only the fans of the remaining vertices
+            wanted = np.zeros(len(self._given), dtype=bool)
+            wanted[vertex_of_target[rest]] = True
+            faces = faces[wanted[faces[:, 0]] | wanted[faces[:, 1]] | wanted[faces[:, 2]]]
+        distance = np.full(len(self._given), np.nan)
+        for start in range(0, len(faces), _FAN_CHUNK):
+            rows = np.ascontiguousarray(faces[start : start + _FAN_CHUNK].T)
+            gathered = [np.take(table, corner, axis=0).T for corner in rows]
+            a, b, c = (np.ascontiguousarray(g[:3]) for g in gathered)
+            terms = self._terms_of(centre, a, b, c)
+            for vertex, g in zip(rows, gathered):
+                t = self._hits(terms, np.ascontiguousarray(g[3:]))
                 hit = np.isfinite(t)
                 # A fold-free fan is pierced once; hits on shared edges agree to rounding.
                 distance[vertex[hit]] = t[hit]
-        return distance[vertex_of_target]
+        result[rest] = distance[vertex_of_target[rest]]
+        return result
 
     def cast_through(self, centre, targets, diagonal, accept=None):
         """Hits of the rays from ``centre`` through ``targets`` that lie nearest to each target.

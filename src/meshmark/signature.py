@@ -32,7 +32,7 @@ is a set of spherical-harmonic shape descriptors of the whole surface and of its
    falls between the stored ones.
 
 A signature is ``1 + directions * len(fractions)`` descriptors; :func:`encode` stores the
-square roots in one byte each (79 x 40 = 3,160 bytes with the defaults).
+square roots in one byte each (127 x 28 = 3,556 bytes with the defaults).
 
 Examples
 --------
@@ -43,7 +43,7 @@ Examples
 >>> spec = SignatureSpec()
 >>> stored = encode(describe(vertices, faces, spec))
 >>> stored.shape, stored.dtype
-((79, 40), dtype('uint8'))
+((127, 28), dtype('uint8'))
 >>> moved = attacks.apply("similarity+reorder", vertices, faces, seed=3)
 >>> query = describe_suspect(*moved, spec)
 >>> float(nearest_part_distances(query, stored[None])[0]) < 0.02
@@ -55,6 +55,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.optimize import nnls
+from scipy.sparse import csr_matrix
 from scipy.spatial import ConvexHull
 
 from .errors import ParameterError
@@ -78,9 +79,16 @@ ENCODING_SCALE = 255.0
 # Triangles split into at most this many pieces per edge (a huge CAD face is then still
 # spread over many voxels, not lumped at its centroid).
 _MAX_SPLIT = 64
-# Query distances are computed over this many originals at a time (fits in a CPU cache level
-# with the default signature; larger chunks were slower).
-_CHUNK = 2000
+# Query distances are computed over blocks of about this many stored bytes (about 1.6 MB as
+# float32, which stays in a CPU cache level: against 10^5 originals blocks of 100 originals
+# were 3-4 times faster than blocks of 2,000).
+_CHUNK_BYTES = 400_000
+
+
+def _chunk(stored):
+    """Originals per block of :data:`_CHUNK_BYTES`."""
+    per = int(np.prod(np.shape(stored)[1:], dtype=np.int64)) or 1
+    return max(1, _CHUNK_BYTES // per)
 
 
 @dataclass(frozen=True)
@@ -107,10 +115,10 @@ class SignatureSpec:
 
     descriptor: str = "sh"
     points: int = 4096
-    directions: int = 26
-    fractions: tuple = (0.5, 0.65, 0.8)
-    shells: tuple = (0.5, 0.8, 1.1, 1.5)
-    degrees: int = 8
+    directions: int = 42
+    fractions: tuple = (0.55, 0.7, 0.85)
+    shells: tuple = (0.6, 1.0, 1.4)
+    degrees: int = 7
     bins: int = 40
 
     def __post_init__(self):
@@ -325,10 +333,10 @@ def _sh_energies(offsets, weights, labels, count, spec):
     cell = labels * shells + np.searchsorted(edges, radius, side="right")
     cells = count * shells
     energy = np.zeros((cells, degrees))
-
-    def add(degree, weight, real, imag):
-        energy[:, degree] += weight * (np.bincount(cell, weights * real, cells) ** 2
-                                       + np.bincount(cell, weights * imag, cells) ** 2)
+    # The weighted sum over the points of each (group, shell) cell, as one sparse product for
+    # all the harmonics of one order m (faster than a bincount per harmonic).
+    summing = csr_matrix((weights, (cell, np.arange(len(cell)))), shape=(cells, len(cell)))
+    columns = np.empty((len(x), 2 * degrees))
 
     pr = np.full(len(x), 1 / np.sqrt(4 * np.pi))
     pi = np.zeros(len(x))
@@ -337,16 +345,19 @@ def _sh_energies(offsets, weights, labels, count, spec):
             factor = -np.sqrt((2 * m + 1) / (2 * m))
             pr, pi = factor * (zr * pr - zi * pi), factor * (zr * pi + zi * pr)
         weight = 1.0 if m == 0 else 2.0  # m and -m have equal magnitudes
-        add(m, weight, pr, pi)
+        k = degrees - m  # degrees m .. degrees-1: real parts in columns 0..k-1, imaginary k..2k-1
+        columns[:, 0], columns[:, k] = pr, pi
         if m + 1 < degrees:
             scale = np.sqrt(2 * m + 3) * x
             r1, i1, r2, i2 = scale * pr, scale * pi, pr, pi
-            add(m + 1, weight, r1, i1)
+            columns[:, 1], columns[:, k + 1] = r1, i1
             for degree in range(m + 2, degrees):
                 a = np.sqrt((4 * degree * degree - 1) / (degree * degree - m * m))
                 b = np.sqrt(((degree - 1) ** 2 - m * m) / (4 * (degree - 1) ** 2 - 1))
                 r1, i1, r2, i2 = a * (x * r1 - b * r2), a * (x * i1 - b * i2), r1, i1
-                add(degree, weight, r1, i1)
+                columns[:, degree - m], columns[:, k + degree - m] = r1, i1
+        sums = summing @ columns[:, :2 * k]
+        energy[:, m:] += weight * (sums[:, :k] ** 2 + sums[:, k:] ** 2)
     out = np.sqrt(energy).reshape(count, shells * degrees)
     return out / np.maximum(out.sum(axis=1, keepdims=True), 1e-300)
 
@@ -421,9 +432,10 @@ def decode(stored):
 def squared_norms(stored):
     """Squared lengths of every stored descriptor, ``(n, parts)`` float32, for the fast query."""
     out = np.empty(stored.shape[:2], dtype=np.float32)
-    for start in range(0, len(stored), _CHUNK):
-        block = decode(stored[start:start + _CHUNK])
-        out[start:start + _CHUNK] = np.einsum("npd,npd->np", block, block)
+    chunk = _chunk(stored)
+    for start in range(0, len(stored), chunk):
+        block = decode(stored[start:start + chunk])
+        out[start:start + chunk] = np.einsum("npd,npd->np", block, block)
     return out
 
 
@@ -449,13 +461,15 @@ def nearest_part_distances(query, stored, norms=None):
         norms = squared_norms(stored)
     query = np.asarray(query, dtype=np.float32)
     length = float(query @ query)
+    scaled = query * np.float32(-2 / ENCODING_SCALE)  # decode folded into the query: one pass less
     out = np.empty(len(stored), dtype=np.float32)
     parts, size = stored.shape[1:]
-    for start in range(0, len(stored), _CHUNK):
-        block = decode(stored[start:start + _CHUNK]).reshape(-1, size)
-        squared = norms[start:start + _CHUNK].reshape(-1) - 2 * (block @ query) + length
-        out[start:start + _CHUNK] = squared.reshape(-1, parts).min(axis=1)
-    return np.sqrt(np.maximum(out, 0))
+    chunk = _chunk(stored)
+    for start in range(0, len(stored), chunk):
+        squared = stored[start:start + chunk].reshape(-1, size).astype(np.float32) @ scaled
+        squared += norms[start:start + chunk].reshape(-1)
+        out[start:start + chunk] = squared.reshape(-1, parts).min(axis=1)
+    return np.sqrt(np.maximum(out + np.float32(length), 0))
 
 
 def _neighbourhoods(spec):
@@ -475,7 +489,11 @@ def _neighbourhoods(spec):
                 rows = [1 + d * shares + order[k] for d in triangle]
                 rows += [1 + d * shares + order[k + 1] for d in triangle] if k + 1 < shares else [0]
                 sets.append(rows)
-    _NEIGHBOURHOODS[spec] = sets = [np.array(rows, dtype=np.int64) for rows in sets]
+    # One array, every set padded to the longest by repeating its first part (which leaves its
+    # hull as it is).
+    width = max((len(rows) for rows in sets), default=0)
+    sets = np.array([rows + rows[:1] * (width - len(rows)) for rows in sets], dtype=np.int64).reshape(-1, width)
+    _NEIGHBOURHOODS[spec] = sets
     return sets
 
 
@@ -489,20 +507,28 @@ def refined_distance(query, stored, spec):
     A cut whose direction or share lies between the stored ones gives a descriptor between
     theirs; the hull of the six nearest stored parts (three directions, two shares) holds an
     approximation of it. Non-negative least squares with weights summing to one find the
-    nearest hull point. About 3 ms per original with the defaults, so it re-ranks the best
-    candidates of :func:`nearest_part_distances`, not the whole catalogue.
+    nearest hull point. Hulls are visited nearest bounding ball first, and the search stops at
+    the first whose ball is farther than the best distance found (no nearer point can be in it),
+    so the result is that of visiting every hull; a few milliseconds per original, so it
+    re-ranks the best candidates of :func:`nearest_part_distances`, not the whole catalogue.
     """
     parts = decode(stored).astype(float)
     query = np.asarray(query, dtype=float)
     best = float(np.sqrt(((parts - query) ** 2).sum(axis=1)).min())
     sets = _neighbourhoods(spec)
-    if not sets:
+    if not len(sets):
         return best
+    members = parts[sets]  # (sets, rows, size)
+    centres = members.mean(axis=1)
+    radii = np.sqrt(((members - centres[:, None, :]) ** 2).sum(axis=2)).max(axis=1)
+    lower = np.sqrt(((centres - query) ** 2).sum(axis=1)) - radii
     # Rows of the least-squares system: the descriptor, then a heavy row for sum(weights) = 1.
     heavy = 100.0
     target = np.concatenate([query, [heavy]])
-    for rows in sets:
-        basis = np.vstack([parts[rows].T, np.full(len(rows), heavy)])
+    for k in np.argsort(lower, kind="stable"):
+        if lower[k] >= best:
+            break
+        basis = np.vstack([members[k].T, np.full(members.shape[1], heavy)])
         weights, _ = nnls(basis, target)
-        best = min(best, float(np.linalg.norm(parts[rows].T @ weights - query)))
+        best = min(best, float(np.linalg.norm(members[k].T @ weights - query)))
     return best

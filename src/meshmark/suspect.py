@@ -12,7 +12,7 @@ import numpy as np
 
 from .affine import fit_affine
 from .geometry import Welded
-from .registration import register
+from .registration import register, shared_targets
 from .smoothing import cancel_smoothing
 
 def no_registration():
@@ -76,8 +76,9 @@ def suspect_poses(suspect_vertices, suspect_faces, original_vertices, original_f
         suspect_faces = reference[1]
     poses = [(suspect_vertices, suspect_faces, no_registration())]
     if registration:
-        reg = register(suspect_vertices, suspect_faces, *reference, symmetric=symmetric)
-        affine = fit_affine(suspect_vertices, suspect_faces, *reference, reg.transform)
+        with shared_targets():  # the original prepared once for both fits
+            reg = register(suspect_vertices, suspect_faces, *reference, symmetric=symmetric)
+            affine = fit_affine(suspect_vertices, suspect_faces, *reference, reg.transform)
         if affine.transform is None:
             poses = [(reg.transform.apply(suspect_vertices), suspect_faces, _similarity_report(reg.transform, reg))]
             for number, transform in enumerate(reg.alternatives if symmetric else (), start=1):
