@@ -2,7 +2,7 @@
 
 Run: python benchmarks/performance.py [--quick] [--json FILE] [--keep DIR]
 
-Full mode (about 10 minutes on a quiet 2-core machine, more when it is shared):
+Full mode (31 minutes at load average 6-8 on this 2-core machine, most of it the 10^7 step):
 
 1. the transform: ``hartley_judd`` + ``analyze`` + ``synthesize`` of 10^6 sorted lognormal values
    (order 4, 3 levels) against numpy's sort of the same 10^6 values unsorted; target <= 20x;
@@ -24,7 +24,7 @@ meshes: the shared bunny subdivided and decimated to size, about 9.2 million ver
 commands' own ``--json`` timing); else this script measures them itself on generated bumpy
 spheres (``bumpy_sphere``), with ``benchmarks/scale.py --measure`` for step 4.
 
-``--quick`` (under a minute) runs 1 to 3 with smaller sizes and fewer repeats, and says which:
+``--quick`` (meant to take under a minute; 71 s at load 7) runs 1 to 3 with smaller sizes and fewer repeats, and says which:
 the transform at 10^6 (3 repeats), the catalogue once, end to end at 10^5 vertices; no 10^7.
 Ratios are taken within this run (each the best of its repeats, the runs alternating), so
 that other work on a shared machine slows both sides alike as far as possible; the load
@@ -77,6 +77,8 @@ def meshmark(*args):
 
 
 def row(name, value, target, unit="x", met=None, note=""):
+    # Each figure as soon as it is measured (stderr), in case a later step does not finish.
+    print(f"  {name}: {value:.2f} {unit} (target {target}; {note})", file=sys.stderr, flush=True)
     return {"figure": name, "value": value, "target": target, "unit": unit, "met": met, "note": note}
 
 
