@@ -414,13 +414,17 @@ def identification(args):
     import meshmark
 
     work = Path(args.work) / "identify"
-    if work.exists():
-        shutil.rmtree(work)
+    # The originals, distractors and their index are kept from run to run (re-indexing them is
+    # then incremental: nothing changed, nothing recomputed); the rest is made again.
+    for folder in ("distractors", "marked", "found", "unmarked"):
+        if (work / folder).exists():
+            shutil.rmtree(work / folder)
     for folder in ("originals", "distractors", "marked", "found", "unmarked"):
-        (work / folder).mkdir(parents=True)
+        (work / folder).mkdir(parents=True, exist_ok=True)
     paths = originals()
     for path in paths:  # copies, so that the index names files of this run
-        shutil.copyfile(path, work / "originals" / path.name)
+        if not (work / "originals" / path.name).is_file():
+            shutil.copyfile(path, work / "originals" / path.name)
     bases = load_bases()
     for i, (label, vertices, faces) in enumerate(make_distractors(bases, args.distractors, "far")):
         io.write_mesh(work / "distractors" / f"shape{i:05d}.ply", vertices, faces)
@@ -428,16 +432,21 @@ def identification(args):
                                       "--jobs", args.jobs, "--json")
     print(f"index of {len(paths)} originals + {args.distractors} distractors: {seconds:.1f} s "
           f"({json.loads(out)['computed']} signatures, {args.jobs} jobs)")
-    truth, bits = {}, {}
+    truth, bits, unmarkable = {}, {}, {}
     for path in paths:
-        for n_bits in (64, 32, 16):
-            try:
-                marked = meshmark.embed(str(work / "originals" / path.name), KEY, bits=n_bits)
-                break
-            except meshmark.ParameterError:
-                continue
-        marked.save(work / "marked" / path.name)
-        bits[path.name] = n_bits
+        try:
+            for n_bits in (64, 32, 16):
+                try:
+                    marked = meshmark.embed(str(work / "originals" / path.name), KEY, bits=n_bits)
+                    break
+                except meshmark.ParameterError:
+                    continue
+            marked.save(work / "marked" / path.name)
+            bits[path.name] = n_bits
+        except meshmark.MeshmarkError as error:  # e.g. a flat mesh, where no ray reads a mark
+            unmarkable[path.name] = str(error).split(": ", 1)[-1][:160]
+    for name, why in unmarkable.items():
+        print(f"not watermarked (so not leaked): {name}: {why}")
     n = 0
     for name, attack, vertices, faces in attacked_marked(work / "marked", args.seeds):
         leak = work / "found" / f"leak_{n:04d}{FORMATS[n % len(FORMATS)]}"
@@ -470,7 +479,7 @@ def identification(args):
             if found:
                 row["p"].append(result["p_false_positive"])
         print(f"meshmark detect {folder}/ --catalogue: {seconds:.0f} s for {len(report['results'])} suspects")
-    print(f"\n{len(paths)} originals watermarked ({', '.join(f'{k}: {v} bits' for k, v in bits.items() if v != 64) or 'all 64 bits'}), "
+    print(f"\n{len(bits)} originals watermarked ({', '.join(f'{k}: {v} bits' for k, v in bits.items() if v != 64) or 'all 64 bits'}), "
           f"{args.distractors} distractor files in the index, --candidates {args.candidates}, --false-alarm 1e-6\n")
     print("| copies | right original | its twin | wrong original | none | largest corrected p | detections run (mean) | seconds per suspect (median) |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
@@ -484,6 +493,8 @@ def identification(args):
 def attacked_marked(folder, seeds):
     """The issue's attacks on every watermarked original, renamed later by the caller."""
     for i, path in enumerate(originals()):
+        if not (Path(folder) / path.name).is_file():
+            continue
         mesh = io.load_mesh(Path(folder) / path.name)
         for label, spec in ATTACKS.items():
             for seed in range(seeds):
@@ -526,6 +537,8 @@ def scale(args):
     print("| originals | build (s) | per original (ms) | build CPU (s) | CPU per original (ms) | index size (bytes per original) |")
     print("|---:|---:|---:|---:|---:|---:|")
     largest = None
+    if args.query_only:  # the query at 10^5 only, from the index of the largest size built before
+        sizes, largest = [], Catalogue.load(work / f"c{max(int(s) for s in args.sizes.split(','))}.mmi")
     for size in sizes:
         started, cpu = time.perf_counter(), _cpu_seconds()
         with batch.make_executor("processes", workers=args.jobs) if args.jobs > 1 else batch.make_executor("serial") as executor:
@@ -553,16 +566,18 @@ def scale(args):
     loaded = time.perf_counter() - started
     big.query_descriptor(np.sqrt(np.full(big.spec.size, 1 / big.spec.size)), top=5)  # the norms, once per load
     prepared = time.perf_counter() - started
-    times = []
+    times, cpu = [], []
     for name, attack, vertices, faces in attacked_copies(1, extra=False):
-        started = time.perf_counter()
+        started, used = time.perf_counter(), time.process_time()
         big.query((vertices, faces), top=5)
         times.append(time.perf_counter() - started)
+        cpu.append(time.process_time() - used)
     print(f"\n{args.originals:,} originals: index {size / 1e6:.0f} MB ({size / args.originals:,.0f} bytes per original), "
           f"load {loaded:.2f} s (+{prepared - loaded:.2f} s once for the norms); query of one suspect (its signature "
           f"and the ranking, top 5 after re-ranking 50): median {np.median(times):.3f} s, 90th percentile "
-          f"{np.quantile(times, 0.9):.3f} s, largest {max(times):.3f} s over {len(times)} attacked copies of the shared "
-          f"meshes ({platform.machine()}, {os.cpu_count()} cores)")
+          f"{np.quantile(times, 0.9):.3f} s, largest {max(times):.3f} s; CPU time median {np.median(cpu):.3f} s, 90th "
+          f"percentile {np.quantile(cpu, 0.9):.3f} s, largest {max(cpu):.3f} s; over {len(times)} attacked copies of the "
+          f"shared meshes ({platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f})")
 
 
 def main():
@@ -586,6 +601,7 @@ def main():
     s.add_argument("--sizes", default="100,1000,10000")
     s.add_argument("--originals", type=int, default=100_000)
     s.add_argument("--jobs", type=int, default=2)
+    s.add_argument("--query-only", action="store_true", help="only the query at --originals, from the largest index built before")
     s.set_defaults(run=scale)
     args = parser.parse_args()
     args.run(args)

@@ -39,9 +39,11 @@ from .record import SUFFIX as RECORD_SUFFIX, record_path_for
 
 __all__ = ["DEFAULT_CANDIDATES", "Identification", "RecordIndex", "identify", "identify_files"]
 
-#: Detections run per suspect by default: in ``benchmarks/find_original.py retrieval`` the true
-#: original was in the top 5 for 99.4 % of attacked copies against 1,217 originals and
-#: distractors (docs/catalogue.md), and each detection costs 0.1-1 s.
+#: Detections run per suspect by default: in ``benchmarks/find_original.py retrieval`` (17
+#: originals + 1,200 distractors, the issue's attacks, docs/catalogue.md) the true original was
+#: within the first 1, 5, 10, 20 and 50 for 94.7, 98.3, 98.3, 98.9 and 99.7 % of 357 attacked
+#: copies: 10 finds no more than 5, 20 few more at four times the worst-case detections (the
+#: search stops at the first success, so a found original costs the same).
 DEFAULT_CANDIDATES = 5
 DEFAULT_FALSE_ALARM = 1e-6
 
