@@ -174,7 +174,10 @@ class EmbedResult:
                 if last and self.source is not None:
                     self.source._source = None  # the output is encoded: the input's bytes are not needed
                 started = time.perf_counter()
-                read_back(self, written, path, warn_only=accepted)
+                try:
+                    read_back(self, written, path, warn_only=accepted)
+                finally:
+                    self._prepared = None  # what embedding computed is not held past its one use
                 self.timing["read_back"] = time.perf_counter() - started
         check_target(path, force=force, source=self.source.path if self.source is not None else None)
         if self.source is not None:
