@@ -17,6 +17,7 @@ import numpy as np
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
+from ._threads import pool_threads
 from .errors import ParameterError
 from .geometry import cross, dot
 
@@ -152,7 +153,7 @@ class Surface:
             self._incidence = (np.concatenate([[0], np.cumsum(counts)]), order // 3)
         starts, triangles = self._incidence
         k = min(neighbours, len(self.vertices))
-        _, nearest = self._tree.query(points, k=k, workers=-1)
+        _, nearest = self._tree.query(points, k=k, workers=pool_threads())  # one core per job under --jobs
         nearest = np.asarray(nearest).reshape(len(points), -1)
         owner = np.repeat(np.arange(len(points)), nearest.shape[1])
         vertex = nearest.ravel()
