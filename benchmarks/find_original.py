@@ -403,7 +403,8 @@ def meshmark_cli(*args, check=True):
     command = [sys.executable, "-c", "from meshmark.cli import main; main()", *map(str, args)]
     started = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True)
-    if check and done.returncode not in (0, 1):
+    # Exit 2 with a JSON report: some suspects failed, and the report lists them.
+    if check and done.returncode not in (0, 1) and not (done.returncode == 2 and done.stdout.startswith("{")):
         sys.exit(f"meshmark {' '.join(map(str, args))} failed: {done.stderr.strip()}")
     return done.returncode, done.stdout, time.perf_counter() - started
 
