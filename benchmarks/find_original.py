@@ -1,10 +1,13 @@
 """Finding a leak's original in a catalogue: retrieval, end-to-end identification, scale.
 
-Run (the numbers of docs/catalogue.md):
+Run (the numbers of docs/catalogue.md, on a shared 2-core machine):
 
-    nice python benchmarks/find_original.py retrieval --work /tmp/find-original
-    nice python benchmarks/find_original.py identify --work /tmp/find-original
-    nice python benchmarks/find_original.py scale --work /tmp/find-original
+    nice python benchmarks/find_original.py retrieval --work /tmp/find-original --distractors 1200 --near 0 --seeds 3
+    nice python benchmarks/find_original.py identify --work /tmp/find-original --distractors 200 --jobs 2 --candidates 5
+    nice python benchmarks/find_original.py scale --work /tmp/find-original --sizes 30,100,300 --jobs 1
+    nice python benchmarks/find_original.py scale --work /tmp/find-original --sizes 30,100,300 --query-only
+
+(the issue's build sizes are ``--sizes 100,1000,10000``, about 0.7 s of CPU per original here).
 
 ``retrieval``: the 17 shared originals (``../shared/meshes`` and ``../shared/catalogue``) plus
 ``--distractors`` shapes made from them (:func:`make_distractors`, described there), queried with
