@@ -342,3 +342,20 @@ def test_the_read_back_reuses_what_embedding_computed_and_reads_the_same():
     lost = io.MeshData(None, "ply", np.asarray(marked._original[0]).copy(), faces)
     with pytest.raises(MeshFileError, match="does not read back"):
         read_back(marked, lost, "out.ply")
+
+
+def test_the_read_back_reads_the_bytes_as_written_without_the_smoothing_fits(tmp_path, monkeypatch):
+    """The bytes about to be written were not smoothed: the read-back leaves out the fits that
+    undo smoothing (and their gate, 0.45 s at 10^6 vertices), and still reads the mark."""
+    from meshmark import resample
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("the read-back ran a smoothing fit")
+
+    vertices, faces = demo_mesh(subdivisions=4)
+    marked = meshmark.embed((vertices, faces), KEY)
+    monkeypatch.setattr(resample, "cancel_smoothing", no_fit)
+    monkeypatch.setattr(resample, "cancel_along_rays", no_fit, raising=False)
+    marked.save(tmp_path / "marked.ply")
+    monkeypatch.undo()
+    assert meshmark.detect(tmp_path / "marked.ply", (vertices, faces), KEY).detected

@@ -770,7 +770,8 @@ def read_back(result, written, path, *, warn_only=False):
     if written.vertices is not result.vertices and np.array_equal(written.vertices, result.vertices):
         written.vertices = result.vertices
     detection = detect((written.vertices, written.faces), (vertices, faces), result._key, record=result.record,
-                       registration=False, _prepared=result._prepared if _reusable(result, vertices, faces) else None)
+                       registration=False, detector=schemes.get(result.record["scheme"]).read_back_options(),
+                       _prepared=result._prepared if _reusable(result, vertices, faces) else None)
     lost = detection.ber > READ_BACK_LOST_BER if detection.ber is not None else not detection.detected
     p_text = (f"p = {statistics.format_p_value(detection.p_false_positive)}"
               + (f", bit error rate {detection.ber:.2f}" if detection.ber is not None else ""))

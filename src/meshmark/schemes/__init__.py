@@ -143,6 +143,12 @@ class Scheme(abc.ABC):
         None for a blind scheme). ``options`` switches the scheme's detector stages (its own
         options object; None for the defaults)."""
 
+    def read_back_options(self):
+        """Detector options for reading the scheme's own output back exactly as it was written
+        (nothing was done to it, so stages that undo attacks can be left out): None for the
+        defaults."""
+        return None
+
     def prepare_suspect(self, suspect_vertices, suspect_faces, original_vertices, original_faces, welded, *,
                         registration=True):
         """Bring the suspect into the frame this scheme reads. A blind scheme reads the suspect

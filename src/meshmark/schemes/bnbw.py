@@ -94,6 +94,11 @@ class BNBWScheme(Scheme):
             )
         return resolved
 
+    def read_back_options(self):
+        """No smoothing fits: the bytes about to be written were not smoothed, and the fits' gate
+        (one walk step over 100,000 vertices) is 0.45 s of a 10^6-vertex read-back."""
+        return DetectorOptions(cancel_on_vertices=False, cancel_along_rays=False)
+
     def prepare_suspect(self, suspect_vertices, suspect_faces, original_vertices, original_faces, welded, *,
                         registration=True):
         """Register the suspect onto the original and weld it as the original was
