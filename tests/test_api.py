@@ -318,7 +318,7 @@ def test_a_thin_plate_is_marked_and_read_after_noise_while_a_nearly_flat_sheet_i
     sheet_faces = np.r_[np.c_[a, b, d], np.c_[a, d, c]]
     with pytest.raises(MeshFileError, match="nearly flat"):
         meshmark.embed((sheet, sheet_faces), KEY).save(tmp_path / "sheet.ply")
-    assert not (tmp_path / "sheet.ply").exists() and not list(tmp_path.glob("sheet*"))
+    assert not list(tmp_path.glob("sheet*"))  # neither the mesh nor its record
 
 
 def test_the_read_back_reuses_what_embedding_computed_and_reads_the_same():

@@ -581,7 +581,7 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     for pose in poses:
         readings.append(read(pose))
         if len(poses) > 1 and readings[-1][1].detected:
-            break  # poses after a success cannot lower the corrected p-value below the bound's use
+            break  # every pose counts in the correction, read or not: the bound holds either way
     best = min(range(len(readings)), key=lambda k: readings[k][1].p_value)
     extraction, decision, decoded_message, message_ok, message_verified, pose_notes = readings[best]
     suspect_vertices, suspect_faces, reg_report, _ = poses[best]

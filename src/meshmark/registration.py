@@ -293,7 +293,8 @@ def register(
 
 # --------------------------------------------------------------------------- symmetry
 
-# A pose whose trimmed residual is within this factor of the registered one fits as well.
+# A pose whose distances to the original (99th percentile, and the farthest point) are within
+# this factor of the registered pose's fits as well.
 _SYMMETRY_FACTOR = 1.5
 # Turns about an axis of (nearly) equal spreads: every 360/n degrees for n up to this.
 _MAX_FOLD = 12
@@ -323,18 +324,11 @@ def _self_maps(target):
     return rotations[keep]
 
 
-def _pose_score(target, points, bound, scale):
-    """The 99th percentile of the points' distances to the nearest dense original point (each
-    at most `bound`), in the suspect's units (so that shrinking it cannot help): unlike a
-    trimmed point-to-plane residual it sees a plate's rim stick out when the plate is turned
-    in its own plane."""
-    distance = _query(target.dense.tree, points, distance_upper_bound=bound)[0]
-    return float(np.quantile(np.minimum(distance, bound), _POSE_QUANTILE)) / scale
-
-
-def _farthest_distance(target, points, bound):
-    """The largest distance of the points to the nearest dense original point (at most `bound`)."""
-    return float(np.minimum(_query(target.dense.tree, points, distance_upper_bound=bound)[0], bound).max())
+def _surface_distances(target, points, bound):
+    """Each point's distance to the nearest dense original point, at most `bound`. Untrimmed
+    and point-to-point, unlike the ICP residual: it sees a plate's rim stick out when the plate
+    is turned in its own plane."""
+    return np.minimum(_query(target.dense.tree, points, distance_upper_bound=bound)[0], bound)
 
 
 def symmetric_alternatives(target, fine, transform, rng):
@@ -343,12 +337,14 @@ def symmetric_alternatives(target, fine, transform, rng):
     A rotation S about the original's centroid that maps the original onto itself gives a
     second registration ``S o transform`` with the same residual: a square plate turned by
     90 degrees, a part with a two-fold axis turned by 180. The watermark is not symmetric, so
-    only one of them reads it; geometry cannot tell which, and detection tries each. The
-    candidates (:func:`_self_maps`) are scored on suspect points by their untrimmed distance to
-    the original (:func:`_pose_score`); those within ``_SYMMETRY_FACTOR`` of the registered
-    score are refined (ICP with a strong point-to-point share, then the exact finish) and kept
-    when they still fit, distinct from each other and from `transform` by more than a degree.
-    At most ``_MAX_ALTERNATIVES`` (the best fits).
+    only one of them reads it; geometry cannot tell which, and detection tries each. Each
+    candidate (:func:`_self_maps`) is kept when, in the suspect's units (so that shrinking
+    cannot help), the 99th percentile of 1,000 suspect points' distances to the original
+    (:func:`_surface_distances`) and the farthest of all `fine` points are within
+    ``_SYMMETRY_FACTOR`` of the registered pose's, after the exact finish, and it is more
+    than a degree from every pose kept. There is no ICP: on a thin part a point-to-plane fit
+    slides in the part's plane, and a turn that maps the original's vertices onto its vertices
+    snaps exactly in the exact finish. At most ``_MAX_ALTERNATIVES`` (the best fits).
     """
     rotations = _self_maps(target)
     if not len(rotations):
@@ -357,25 +353,23 @@ def symmetric_alternatives(target, fine, transform, rng):
     registered = transform.apply(probe)
     radius = float(np.sqrt(np.mean(np.sum((registered - registered.mean(axis=0)) ** 2, axis=1))))
     bound = _SEARCH_BOUND * radius
-    limit = _SYMMETRY_FACTOR * _pose_score(target, registered, bound, transform.scale) + target.floor
     centroid = target.moments[0]
     moved = np.einsum("kij,nj->kni", rotations, registered - centroid) + centroid
-    distance = _query(target.dense.tree, moved.reshape(-1, 3), distance_upper_bound=bound)[0]
-    scores = np.quantile(np.minimum(distance, bound).reshape(len(rotations), -1), _POSE_QUANTILE, axis=1)
-    scores = scores / transform.scale
-    # The survivors of the cheap filter: the farthest of all the fine points must fit too (the
+    distances = _surface_distances(target, np.vstack([registered[None], moved]).reshape(-1, 3), bound)
+    quantiles = np.quantile(distances.reshape(len(rotations) + 1, -1), _POSE_QUANTILE, axis=1) / transform.scale
+    limit = _SYMMETRY_FACTOR * quantiles[0] + target.floor
+    scores = quantiles[1:]
+    # The cheap filter's survivors: the farthest of all the fine points must fit too (the
     # corners of a square plate turned by 98 degrees are few but stick out).
-    farthest = _farthest_distance(target, transform.apply(fine), bound) / transform.scale
+    farthest = _surface_distances(target, transform.apply(fine), bound).max() / transform.scale
     kept = [transform]
     for k in np.argsort(scores):
         if len(kept) > _MAX_ALTERNATIVES or scores[k] > limit:
             break
-        turn = Similarity(rotations[k], 1.0, centroid - rotations[k] @ centroid)
-        turned = turn.after(transform)
-        if _farthest_distance(target, turned.apply(fine), bound) / turned.scale > _SYMMETRY_FACTOR * farthest + target.floor:
+        turned = Similarity(rotations[k], 1.0, centroid - rotations[k] @ centroid).after(transform)
+        if _surface_distances(target, turned.apply(fine), bound).max() / turned.scale > (
+                _SYMMETRY_FACTOR * farthest + target.floor):
             continue
-        # No ICP here: on a thin part a point-to-plane fit slides in the part's plane. A turn
-        # that maps the original's vertices onto its vertices snaps exactly (the exact finish).
         candidate, _ = _exact_finish(target, fine, turned)
         if all(candidate.after(other.inverse()).angle_degrees > 1.0 for other in kept):
             kept.append(candidate)
