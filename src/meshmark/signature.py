@@ -336,7 +336,10 @@ def _sh_energies(offsets, weights, labels, count, spec):
     # The weighted sum over the points of each (group, shell) cell, as one sparse product for
     # all the harmonics of one order m (faster than a bincount per harmonic).
     summing = csr_matrix((weights, (cell, np.arange(len(cell)))), shape=(cells, len(cell)))
-    columns = np.empty((len(x), 2 * degrees))
+    # One harmonic per row: every write below is contiguous (a column per harmonic was strided
+    # and cost 1.7 x the time), and the same operations in the same order give the same bits.
+    rows = np.empty((2 * degrees, len(x)))
+    scratch = np.empty(len(x))
 
     pr = np.full(len(x), 1 / np.sqrt(4 * np.pi))
     pi = np.zeros(len(x))
@@ -345,18 +348,21 @@ def _sh_energies(offsets, weights, labels, count, spec):
             factor = -np.sqrt((2 * m + 1) / (2 * m))
             pr, pi = factor * (zr * pr - zi * pi), factor * (zr * pi + zi * pr)
         weight = 1.0 if m == 0 else 2.0  # m and -m have equal magnitudes
-        k = degrees - m  # degrees m .. degrees-1: real parts in columns 0..k-1, imaginary k..2k-1
-        columns[:, 0], columns[:, k] = pr, pi
+        k = degrees - m  # degrees m .. degrees-1: real parts in rows 0..k-1, imaginary k..2k-1
+        block = rows[:2 * k]
+        block[0], block[k] = pr, pi
         if m + 1 < degrees:
             scale = np.sqrt(2 * m + 3) * x
-            r1, i1, r2, i2 = scale * pr, scale * pi, pr, pi
-            columns[:, 1], columns[:, k + 1] = r1, i1
+            np.multiply(scale, pr, out=block[1])
+            np.multiply(scale, pi, out=block[k + 1])
             for degree in range(m + 2, degrees):
                 a = np.sqrt((4 * degree * degree - 1) / (degree * degree - m * m))
                 b = np.sqrt(((degree - 1) ** 2 - m * m) / (4 * (degree - 1) ** 2 - 1))
-                r1, i1, r2, i2 = a * (x * r1 - b * r2), a * (x * i1 - b * i2), r1, i1
-                columns[:, degree - m], columns[:, k + degree - m] = r1, i1
-        sums = summing @ columns[:, :2 * k]
+                for row in (degree - m, k + degree - m):  # a * (x * P_{l-1} - b * P_{l-2})
+                    np.multiply(x, block[row - 1], out=scratch)
+                    np.subtract(scratch, b * block[row - 2], out=scratch)
+                    np.multiply(a, scratch, out=block[row])
+        sums = summing @ block.T
         energy[:, m:] += weight * (sums[:, :k] ** 2 + sums[:, k:] ** 2)
     out = np.sqrt(energy).reshape(count, shells * degrees)
     return out / np.maximum(out.sum(axis=1, keepdims=True), 1e-300)
