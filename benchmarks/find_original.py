@@ -6,6 +6,7 @@ Run (the numbers of docs/catalogue.md, on a shared 2-core machine):
     nice python benchmarks/find_original.py identify --work /tmp/find-original --distractors 200 --jobs 2 --candidates 5
     nice python benchmarks/find_original.py scale --work /tmp/find-original --sizes 30,100,300 --jobs 1
     nice python benchmarks/find_original.py scale --work /tmp/find-original --sizes 30,100,300 --query-only
+    python benchmarks/find_original.py cut-directions
 
 (the issue's build sizes are ``--sizes 100,1000,10000``, about 0.7 s of CPU per original here).
 
@@ -68,7 +69,8 @@ EXTRA_ATTACKS = {
 FIRST = dict(directions=26, fractions=(0.5, 0.65, 0.8), shells=(0.5, 0.8, 1.1, 1.5), degrees=8)
 #: Signatures compared: the chosen one (sh with parts, refined) and the alternatives.
 SIGNATURES = {
-    "sh, parts, refined (chosen)": sg.SignatureSpec(),
+    "sh, parts, refined, cuts (chosen)": sg.SignatureSpec(),
+    "sh, parts, refined": sg.SignatureSpec(),
     "sh, parts": sg.SignatureSpec(),
     "sh, parts, refined (first: 26 x 3 parts, 5 shells x 8)": sg.SignatureSpec(**FIRST),
     "sh, global": sg.SignatureSpec(**dict(FIRST, directions=0)),
@@ -76,8 +78,10 @@ SIGNATURES = {
     "cdh, global": sg.SignatureSpec(descriptor="cdh", **dict(FIRST, directions=0)),
     "d2, global": sg.SignatureSpec(descriptor="d2", **dict(FIRST, directions=0)),
 }
-CHOSEN = "sh, parts, refined (chosen)"
-REFINED = {CHOSEN, "sh, parts, refined (first: 26 x 3 parts, 5 shells x 8)"}
+CHOSEN = "sh, parts, refined, cuts (chosen)"
+REFINED = {CHOSEN, "sh, parts, refined", "sh, parts, refined (first: 26 x 3 parts, 5 shells x 8)"}
+#: Rows whose queries also use the suspect's own cut pieces (``signature.describe_query``).
+WITH_CUTS = {CHOSEN}
 #: Originals that are one shape: a search that finds the other one of a pair has found it
 #: (detection then needs the one that was marked; ``identify`` checks that).
 SAME_SHAPE = [{"venus_head.ply", "venus_head.stl"}, {"beetle.obj", "beetle-alt.obj"}, {"bunny.obj", "bunny_lowres.off"}]
@@ -247,14 +251,15 @@ def load_bases():
     return bases
 
 
-def attacked_copies(seeds, extra=True):
-    """Every original under every attack: ``(name, attack label, vertices, faces)``; the
-    attack's failure on a mesh is replaced as :data:`ATTACKS` says."""
+def attacked_copies(seeds, extra=True, first=0):
+    """Every original under every attack: ``(name, attack label, vertices, faces)``, seeds
+    ``first`` .. ``first + seeds - 1``; the attack's failure on a mesh is replaced as
+    :data:`ATTACKS` says."""
     table = dict(ATTACKS, **(EXTRA_ATTACKS if extra else {}))
     for i, path in enumerate(originals()):
         mesh = io.load_mesh(path)
         for label, spec in table.items():
-            for seed in range(seeds):
+            for seed in range(first, first + seeds):
                 chain = spec + "+similarity+reorder"
                 try:
                     vertices, faces = attacks.apply(chain, mesh.vertices, mesh.faces, seed=1000 * seed + i)
@@ -318,7 +323,7 @@ def retrieval(args):
 
     queries = query_labels(args.seeds)
     rows = {}
-    for label, spec in SIGNATURES.items():
+    for label, spec in list(SIGNATURES.items())[:args.rows]:
         key = json.dumps(spec.to_dict(), sort_keys=True)
         tag = f"sig-{hashlib.sha256(key.encode()).hexdigest()[:12]}-{args.distractors}-{args.near}-{args.seeds}"
         t = time.perf_counter()
@@ -328,10 +333,52 @@ def retrieval(args):
             "near": sg.encode(_signatures(inputs()["near"], spec, sg.describe)).reshape(args.near, spec.parts, spec.size),
             "queries": np.array([sg.describe_suspect(v, f, spec) for _, _, v, f in inputs()["queries"]], dtype=np.float32),
         }, near=args.near)
+        cuts = None
+        if args.seed_offset:  # fresh copies (other seeds) against the same stored signatures
+            fresh = _cached_cuts(work / f"queries-{tag}-from{args.seed_offset}-{_cut_parameters()}.npz",
+                                 lambda: _fresh_queries(args.seeds, args.seed_offset, spec))
+            data = dict(data, queries=fresh["whole"])
+            made_cuts = fresh
+        elif label in WITH_CUTS:
+            # The query side only (the stored signatures are the same): cached apart.
+            made_cuts = _cached_cuts(work / f"cuts-{tag}-{_cut_parameters()}.npz", lambda: _query_cuts(inputs()["queries"], spec))
+        if label in WITH_CUTS:
+            cuts = np.split(made_cuts["cuts"], np.cumsum(made_cuts["counts"])[:-1])
         print(f"{label}: signatures in {time.perf_counter() - t:.0f} s", file=sys.stderr)
-        rows[label] = _rank(data, names, args.distractors, args.near, queries, spec, refine=label in REFINED)
+        rows[label] = _rank(data, names, args.distractors, args.near, queries, spec, refine=label in REFINED, cuts=cuts)
     _print_retrieval(rows, queries, args)
     print(f"\n({time.perf_counter() - started:.0f} s; {platform.machine()}, {platform.python_version()})")
+
+
+def _cut_parameters():
+    """A short hash of the query-side cut parameters (``signature.CUT_*``), for the cache's name."""
+    key = json.dumps([sg.CUT_ANGLES, sg.CUT_AZIMUTHS, sg.CUT_MIN_KEEP])
+    return hashlib.sha256(key.encode()).hexdigest()[:8]
+
+
+def _cached_cuts(path, make):
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    value = make()
+    np.savez(path, **value)
+    return value
+
+
+def _fresh_queries(seeds, first, spec):
+    """Whole descriptors and cut pieces of the copies made with seeds ``first`` ...: copies the
+    parameters were not chosen on."""
+    print(f"attacking copies (seeds {first} to {first + seeds - 1}) ...", file=sys.stderr)
+    queries = [sg.describe_query(v, f, spec) for _, _, v, f in attacked_copies(seeds, first=first)]
+    return {"whole": np.array([q.whole for q in queries], dtype=np.float32),
+            "cuts": np.concatenate([q.cuts for q in queries]).astype(np.float32),
+            "counts": np.array([len(q.cuts) for q in queries])}
+
+
+def _query_cuts(queries, spec):
+    """The cut pieces of every query (``signature.describe_query``), concatenated, and their counts."""
+    pieces = [sg.describe_query(v, f, spec).cuts for _, _, v, f in queries]
+    return {"cuts": np.concatenate(pieces).astype(np.float32), "counts": np.array([len(p) for p in pieces])}
 
 
 def query_labels(seeds, extra=True):
@@ -340,10 +387,10 @@ def query_labels(seeds, extra=True):
     return [(path.name, label) for path in originals() for label in table for _ in range(seeds)]
 
 
-def _rank(data, names, far, near, queries, spec, refine):
+def _rank(data, names, far, near, queries, spec, refine, cuts=None):
     """For each query (``(name, attack)``), the rank of its original (or a same-shape twin)
     against originals plus ``far`` distractors, and against originals plus ``near`` variants
-    (counts)."""
+    (counts), ranked as ``Catalogue.query`` ranks (``signature.query_distances``)."""
     out = {}
     for set_name, distractors in (("far", far), ("near", near)):
         if set_name == "near" and not distractors:
@@ -351,12 +398,10 @@ def _rank(data, names, far, near, queries, spec, refine):
         stored = np.concatenate([data["originals"], data[set_name]]) if distractors else data["originals"]
         norms = sg.squared_norms(stored)
         ranks, times = [], []
-        for (name, attack), query in zip(queries, data["queries"]):
+        for k, ((name, attack), whole) in enumerate(zip(queries, data["queries"])):
+            query = sg.Query(whole, cuts[k]) if cuts is not None else whole
             t = time.perf_counter()
-            d = sg.nearest_part_distances(query, stored, norms).astype(float)
-            if refine:
-                top = np.argsort(d, kind="stable")[:RERANK]
-                d[top] = [sg.refined_distance(query, stored[j], spec) for j in top]
+            d, _ = sg.query_distances(query, stored, spec, norms, rerank=RERANK if refine else 0)
             times.append(time.perf_counter() - t)
             order = np.argsort(d, kind="stable")
             rank = next(r for r, j in enumerate(order) if j < len(names) and same_shape(names[j], name))
@@ -373,7 +418,8 @@ def _print_retrieval(rows, queries, args):
                             ("near", f"17 originals + {args.near} near variants")):
         if not any(set_name in r for r in rows.values()):
             continue
-        print(f"\n### {title}: true original first / in the top 5 ({args.seeds} seeds x 17 originals per attack)\n")
+        seeds = f"seeds {args.seed_offset} to {args.seed_offset + args.seeds - 1}" if args.seed_offset else f"{args.seeds} seeds"
+        print(f"\n### {title}: true original first / in the top 5 ({seeds} x 17 originals per attack)\n")
         print("| signature | " + " | ".join(attacks_seen) + " | issue's attacks | median query (ms) |")
         print("|---|" + "---:|" * (len(attacks_seen) + 2))
         for label, result in rows.items():
@@ -516,6 +562,53 @@ def attacked_marked(folder, seeds):
 # --------------------------------------------------------------------------- scale
 
 
+def cut_directions(args):
+    """Why crops miss: a part's descriptor against the cut's direction and share.
+
+    Each named original cut at random (30 % of its vertices removed by a plane, as ``crop:0.3``
+    does, without moving it); the copy's whole descriptor against the original's part cut
+    along the true direction at the copy's area share (the same surface), along the true
+    direction at the stored shares, along the nearest stored direction at the copy's share,
+    and the nearest stored part (what the index compares).
+    """
+    spec = sg.SignatureSpec()
+    stored_directions = sg.sphere_directions(spec.directions)
+
+    def part(points, weights, direction, share):
+        order = np.argsort(-(points - weights @ points) @ direction, kind="stable")
+        kept = order[:int(np.searchsorted(np.cumsum(weights[order]), share)) + 1]
+        offsets, w = sg._normalised(points[kept], weights[kept], np.zeros(len(kept), dtype=np.int64), 1)
+        return np.sqrt(sg.DESCRIPTORS.get(spec.descriptor).compute(offsets, w, np.zeros(len(kept), dtype=np.int64), 1, spec)[0])
+
+    print("| original | area kept | degrees to the nearest stored direction | same cut | true direction, stored shares | "
+          "nearest stored direction, same share | nearest stored part |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    rng = np.random.default_rng(args.seed)
+    for name in args.names.split(","):
+        path = next(p for p in originals() if p.name == name)
+        mesh = io.load_mesh(path)
+        vertices, faces = mesh.vertices, mesh.faces
+        points, weights = sg.surface_points(vertices, faces, spec.points)
+        roots = np.sqrt(sg.describe(vertices, faces, spec))
+        areas = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                                              vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
+        for _ in range(args.cuts):
+            direction = rng.normal(size=3)
+            direction /= np.linalg.norm(direction)
+            keep = np.ones(len(vertices), dtype=bool)
+            keep[np.argsort(vertices @ direction, kind="stable")[:round(0.3 * len(vertices))]] = False
+            kept_faces = keep[faces].all(axis=1)
+            share = areas[kept_faces].sum() / areas.sum()
+            query = sg.describe_suspect(vertices, faces[kept_faces], spec)
+            nearest = stored_directions[np.argmax(stored_directions @ direction)]
+            angle = np.degrees(np.arccos(np.clip(nearest @ direction, -1, 1)))
+            same = np.linalg.norm(part(points, weights, direction, share) - query)
+            stored_shares = min(np.linalg.norm(part(points, weights, direction, f) - query) for f in spec.fractions)
+            nearest_share = np.linalg.norm(part(points, weights, nearest, share) - query)
+            best = np.sqrt(((roots - query) ** 2).sum(axis=1)).min()
+            print(f"| {name} | {share:.3f} | {angle:.1f} | {same:.4f} | {stored_shares:.4f} | {nearest_share:.4f} | {best:.4f} |")
+
+
 def _cpu_seconds():
     """CPU time of this process and of its finished children (worker processes): on a shared
     machine the wall time also counts the waits for a core."""
@@ -550,8 +643,10 @@ def scale(args):
         seconds, cpu = time.perf_counter() - started, _cpu_seconds() - cpu
         catalogue.save(work / f"c{size}.mmi")
         per = os.path.getsize(work / f"c{size}.mmi") / size
-        print(f"| {size:,} | {seconds:.1f} | {1000 * seconds / size:.1f} | {cpu:.1f} | {1000 * cpu / size:.1f} | {per:,.0f} |",
-              flush=True)
+        # Pool workers are the forkserver's children, not this process's: their CPU time is not
+        # visible here, so only a serial build states it.
+        cpu_cells = f"{cpu:.1f} | {1000 * cpu / size:.1f}" if args.jobs == 1 else "- | -"
+        print(f"| {size:,} | {seconds:.1f} | {1000 * seconds / size:.1f} | {cpu_cells} | {per:,.0f} |", flush=True)
         largest = catalogue
     # 10^5 originals: the real signatures, perturbed, under realistic paths.
     rng = np.random.default_rng(5)
@@ -592,6 +687,9 @@ def main():
     r.add_argument("--distractors", type=int, default=1200)
     r.add_argument("--near", type=int, default=0)
     r.add_argument("--seeds", type=int, default=3)
+    r.add_argument("--seed-offset", type=int, default=0,
+                   help="query copies made with seeds from this one on (the stored signatures stay those cached)")
+    r.add_argument("--rows", type=int, default=len(SIGNATURES), help="only the first ROWS signatures of the table")
     r.set_defaults(run=retrieval)
     i = sub.add_parser("identify")
     i.add_argument("--work", required=True)
@@ -600,6 +698,11 @@ def main():
     i.add_argument("--jobs", type=int, default=2)
     i.add_argument("--candidates", type=int, default=5)
     i.set_defaults(run=identification)
+    c = sub.add_parser("cut-directions")
+    c.add_argument("--names", default="horse.ply,suzanne.obj,beetle.obj,cheburashka.obj")
+    c.add_argument("--cuts", type=int, default=4)
+    c.add_argument("--seed", type=int, default=5)
+    c.set_defaults(run=cut_directions)
     s = sub.add_parser("scale")
     s.add_argument("--work", required=True)
     s.add_argument("--sizes", default="100,1000,10000")

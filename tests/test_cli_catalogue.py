@@ -49,7 +49,11 @@ def test_index_then_detect_a_renamed_leak_reports_its_original_and_the_candidate
     assert os.path.basename(report["original"]) == "part0.ply" and report["detected"] is True
     assert report["tried"] == 3 and len(report["candidates"]) == 3
     assert {"path", "rank", "signature_distance"} <= set(report["candidates"][0])
-    assert report["candidates"][0]["p_false_positive"] == report["p_false_positive"] < 1e-6
+    # The three originals are blobs of one generator, nearly one shape after a crop, so the
+    # signature may rank another first; detection decides, and reports the one it proved.
+    proved = next(c for c in report["candidates"] if c["path"] == report["original"])
+    assert proved["p_false_positive"] == report["p_false_positive"] < 1e-6
+    assert all(not c.get("detected") for c in report["candidates"] if c["rank"] < proved["rank"])
     for field in ("correlation", "ber", "threshold", "message", "registration", "p_false_positive_uncorrected"):
         assert field in report
     table = run("detect", owner / "found" / "leak_0042.obj", "--catalogue", index, "--key", KEY,

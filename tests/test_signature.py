@@ -128,3 +128,49 @@ def test_the_alternatives_are_registered_distributions_and_unknown_ones_are_refu
     with pytest.raises(ParameterError, match="fractions"):
         sg.SignatureSpec(fractions=(0.5, 1.2))
     assert sg.SignatureSpec.from_dict(SPEC.to_dict()) == SPEC
+
+
+def _angle(a, b):
+    return np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))
+
+
+def test_a_plane_cut_is_found_with_its_normal_pointing_into_the_copy(blob):
+    vertices, faces = blob
+    assert sg.cut_planes(vertices, faces) == []  # closed: nothing was cut
+    normal = np.array([0.3, -0.8, 0.52])
+    cropped = attacks.apply("crop:ratio=0.3,normal=0.3,-0.8,0.52", vertices, faces)
+    (found, rim), = sg.cut_planes(*cropped)
+    assert _angle(found, normal) < 3 and len(rim) >= 12
+
+
+def test_a_copy_that_repeats_its_vertices_per_triangle_shows_the_same_cut(blob):
+    # As an STL file stores it: every triangle has three vertices of its own.
+    vertices, faces = attacks.apply("crop:ratio=0.3,normal=1,0,0", *blob)
+    unwelded = vertices[faces.reshape(-1)], np.arange(3 * len(faces)).reshape(-1, 3)
+    (found, _), = sg.cut_planes(*unwelded)
+    assert _angle(found, [1, 0, 0]) < 3
+
+
+def test_the_cut_pieces_bring_a_copy_cut_between_the_stored_directions_nearer_its_original(blob):
+    vertices, faces = blob
+    stored = sg.encode(sg.describe(vertices, faces, SPEC))
+    # The direction farthest from every stored one (of many tried): the worst case for parts.
+    stored_directions = sg.sphere_directions(SPEC.directions)
+    tried = sg.sphere_directions(2000)
+    normal = tried[np.argmin((tried @ stored_directions.T).max(axis=1))]
+    spec = "crop:ratio=0.3,normal=" + ",".join(f"{x:.6f}" for x in normal)
+    cropped = attacks.apply(spec + "+similarity", vertices, faces, seed=5)
+    query = sg.describe_query(*cropped, SPEC)
+    assert len(query.cuts) > 10
+    whole = float(sg.nearest_part_distances(query.whole, stored[None])[0])
+    cut = float(sg.nearest_cut_distances(query.cuts, stored[None])[0])
+    assert cut < 0.6 * whole
+    distances, _ = sg.query_distances(query, stored[None], SPEC)
+    assert distances[0] <= min(cut, sg.refined_distance(query.whole, stored, SPEC)) + 1e-6
+
+
+def test_a_copy_without_a_cut_is_queried_by_its_whole_surface_alone(blob):
+    query = sg.describe_query(*attacks.apply("noise:0.003+similarity", *blob, seed=1), SPEC)
+    assert query.cuts.shape == (0, SPEC.size)
+    assert np.allclose(query.whole, sg.describe_suspect(*attacks.apply("noise:0.003+similarity", *blob, seed=1), SPEC))
+    assert np.isinf(sg.nearest_cut_distances(query.cuts, sg.encode(sg.describe(*blob, SPEC))[None])).all()

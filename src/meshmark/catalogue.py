@@ -300,32 +300,33 @@ class Catalogue:
 
     # ---------------------------------------------------------------- queries
 
-    def describe(self, suspect):
-        """The suspect's descriptor (``suspect``: a path, ``(vertices, faces)``, a trimesh or a
+    def describe(self, suspect) -> signatures.Query:
+        """The suspect's descriptors (``suspect``: a path, ``(vertices, faces)``, a trimesh or a
         loaded :class:`meshmark.io.MeshData`), for :meth:`query_descriptor`."""
         vertices, faces = _arrays(suspect)
-        return signatures.describe_suspect(vertices, faces, self.spec)
+        return signatures.describe_query(vertices, faces, self.spec)
 
     def query(self, suspect, *, top=5, rerank=DEFAULT_RERANK) -> list[Match]:
         """The ``top`` originals whose shape (or a part of it) is nearest to ``suspect``'s."""
         return self.query_descriptor(self.describe(suspect), top=top, rerank=rerank)
 
     def query_descriptor(self, descriptor, *, top=5, rerank=DEFAULT_RERANK) -> list[Match]:
-        """As :meth:`query`, from :meth:`describe`'s result: every original by its nearest
-        part, then the best ``max(top, rerank)`` re-ranked by the refined distance."""
+        """As :meth:`query`, from :meth:`describe`'s result (or a whole-surface descriptor
+        alone): every original by its nearest part; the best ``max(top, rerank)`` re-ranked by
+        the refined distance; the best :data:`~meshmark.signature.CUT_SHORTLIST` also by the
+        suspect's cut pieces, when it has a planar cut (each original keeps the smallest of its
+        distances)."""
         if isinstance(top, bool) or not isinstance(top, (int, np.integer)) or top < 1:
             raise ParameterError(f"top must be a positive whole number, got {top!r}")
         if not len(self):
             return []
         if self._norms is None:
             self._norms = signatures.squared_norms(self.signatures)
-        distances = signatures.nearest_part_distances(descriptor, self.signatures, self._norms).astype(float)
-        shortlist = min(len(self), max(top, rerank or 0))
-        best = np.argpartition(distances, shortlist - 1)[:shortlist] if shortlist < len(self) else np.arange(len(self))
-        if rerank:
-            distances[best] = [signatures.refined_distance(descriptor, self.signatures[i], self.spec) for i in best]
+        distances, shortlist = signatures.query_distances(descriptor, self.signatures, self.spec, self._norms, rerank)
+        if len(shortlist) < top:  # the best of the shortlist are the best of all
+            shortlist = np.argpartition(distances, min(top, len(self)) - 1)[:top] if top < len(self) else np.arange(len(self))
         # Ties (identical originals) keep the index's order.
-        best = best[np.lexsort((best, distances[best]))][:top]
+        best = shortlist[np.lexsort((shortlist, distances[shortlist]))][:top]
         return [Match(rank, float(distances[i]), self.entries[i]) for rank, i in enumerate(best)]
 
     def identify(self, suspect, key, **options):

@@ -178,7 +178,7 @@ def describe_file(job: DescribeJob, *shared):
         if not len(mesh.faces):
             raise ParameterError(f"{job.suspect}: has no faces (a point cloud); a catalogue search needs a surface")
         spec = signature.SignatureSpec.from_dict(job.spec)
-        return {"input": job.suspect, "descriptor": signature.describe_suspect(mesh.vertices, mesh.faces, spec)}
+        return {"input": job.suspect, "descriptor": signature.describe_query(mesh.vertices, mesh.faces, spec)}
 
     return batch._guarded(job.suspect, work)
 

@@ -30,6 +30,15 @@ is a set of spherical-harmonic shape descriptors of the whole surface and of its
    the best candidates only, to the nearest point of the small convex hulls spanned by
    neighbouring parts (:func:`refined_distance`), which follows a cut whose direction or share
    falls between the stored ones.
+5. **The suspect's own cut** (:func:`describe_query`): a copy cut by a plane has a planar
+   boundary loop (:func:`cut_planes`). Its descriptor is compared with parts cut along only 42
+   stored directions, and a part's descriptor moves fast with the cut's direction (measured
+   on horse, suzanne, beetle and cheburashka: the part along the true direction lies 0.004-0.05
+   from the copy, the part along the nearest stored direction, 8-17 degrees off, 0.02-0.25).
+   So the query also describes pieces of the suspect cut off by planes tilted 0-16 degrees
+   from its own cut and moved just past its rim: each such piece is exactly the original's
+   part along the tilted direction, one of which comes within a few degrees of a stored one.
+   The best of those distances counts for the best candidates (:data:`CUT_SHORTLIST`).
 
 A signature is ``1 + directions * len(fractions)`` descriptors; :func:`encode` stores the
 square roots in one byte each (127 x 28 = 3,556 bytes with the defaults).
@@ -55,7 +64,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.optimize import nnls
-from scipy.sparse import csr_matrix
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull
 
 from .errors import ParameterError
@@ -65,10 +75,15 @@ __all__ = [
     "DESCRIPTORS",
     "SignatureSpec",
     "describe",
+    "describe_query",
     "describe_suspect",
+    "cut_planes",
+    "Query",
     "decode",
     "encode",
+    "nearest_cut_distances",
     "nearest_part_distances",
+    "query_distances",
     "part_groups",
     "refined_distance",
     "surface_points",
@@ -83,6 +98,23 @@ _MAX_SPLIT = 64
 # float32, which stays in a CPU cache level: against 10^5 originals blocks of 100 originals
 # were 3-4 times faster than blocks of 2,000).
 _CHUNK_BYTES = 400_000
+
+# The suspect's cut (``describe_query``): pieces cut off by planes tilted by these angles
+# (degrees) from a planar boundary loop's plane, with this many directions around it at each
+# angle, kept when they hold at least CUT_MIN_KEEP of the suspect's area; measured on the crop
+# 30 % copies of the 17 shared originals (``docs/catalogue.md``): 0-16 degrees in steps of 4
+# found more originals first on fresh copies (seeds 3-5) than 0-10 or 0-15 in steps of 5.
+CUT_ANGLES = (0.0, 4.0, 8.0, 12.0, 16.0)
+CUT_AZIMUTHS = (1, 6, 10, 14, 18)
+CUT_MIN_KEEP = 0.6
+#: Originals (nearest by the whole suspect) that are also compared with the cut pieces.
+CUT_SHORTLIST = 200
+# A boundary loop is a cut when it has at least this many vertices, spans at least this share
+# of the suspect's diagonal and lies this flat (out-of-plane spread over in-plane spread).
+_CUT_MIN_VERTICES = 12
+_CUT_MIN_SPAN = 0.05
+_CUT_FLATNESS = 0.05
+_CUT_MAX_PLANES = 4
 
 
 def _chunk(stored):
@@ -414,6 +446,162 @@ def describe(vertices, faces, spec=SignatureSpec()):
     index, labels, count = part_groups(points, weights, spec.directions, spec.fractions)
     offsets, w = _normalised(points[index], weights[index], labels, count)
     return DESCRIPTORS.get(spec.descriptor).compute(offsets, w, labels, count, spec)
+
+
+@dataclass(frozen=True)
+class Query:
+    """A suspect's descriptors, as square roots: ``whole`` (size,) of its whole surface, and
+    ``cuts`` (k, size) of the pieces cut off along its own planar cuts (k = 0 for a copy
+    without a planar boundary); see :func:`describe_query`."""
+
+    whole: np.ndarray
+    cuts: np.ndarray
+
+
+def cut_planes(vertices, faces):
+    """The planes of a mesh's planar boundary loops (where a copy was cut by a plane).
+
+    Vertices at one position count as one (an STL file repeats them). A loop counts when it has
+    at least 12 vertices, spans at least 5 % of the diagonal and is flat: its spread out of its
+    best-fitting plane is under 5 % of its spread in it. At most the four widest loops.
+
+    Returns
+    -------
+    list of (normal, rim)
+        ``normal`` (3,) unit, pointing from the plane into the mesh (towards its centroid);
+        ``rim`` (k, 3) the loop's vertices.
+    """
+    vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if not len(faces):
+        return []
+    diagonal = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    if not diagonal > 0:
+        return []
+    # Weld by position on a grid of 2^-20 of the diagonal (three 21-bit keys fit one int64).
+    cells = np.floor((vertices - vertices.min(axis=0)) / diagonal * (1 << 20)).astype(np.int64)
+    _, first, welded = np.unique((cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2],
+                                 return_index=True, return_inverse=True)
+    points, faces = vertices[first], welded.reshape(-1)[faces]
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    keys, counts = np.unique(edges[:, 0] * len(points) + edges[:, 1], return_counts=True)
+    boundary = keys[counts == 1]
+    if not len(boundary):
+        return []
+    a, b = boundary // len(points), boundary % len(points)
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(points), len(points)))
+    _, loop = connected_components(graph, directed=False)
+    on = np.unique(np.concatenate([a, b]))
+    centre = points.mean(axis=0)
+    found = []
+    for label in np.unique(loop[on]):
+        rim = points[on[loop[on] == label]]
+        if len(rim) < _CUT_MIN_VERTICES:
+            continue
+        middle = rim.mean(axis=0)
+        _, spread, axes = np.linalg.svd(rim - middle, full_matrices=False)
+        in_plane = spread[:2].mean() / np.sqrt(len(rim))
+        if spread[2] > _CUT_FLATNESS * spread[:2].mean() or in_plane < _CUT_MIN_SPAN * diagonal:
+            continue
+        normal = axes[2] if (centre - middle) @ axes[2] >= 0 else -axes[2]
+        found.append((in_plane, normal, rim))
+    found.sort(key=lambda item: -item[0])
+    return [(normal, rim) for _, normal, rim in found[:_CUT_MAX_PLANES]]
+
+
+def _tilted(normal):
+    """Unit directions within CUT_ANGLES of ``normal``."""
+    side = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
+    side /= np.linalg.norm(side)
+    other = np.cross(normal, side)
+    out = []
+    for angle, count in zip(np.radians(CUT_ANGLES), CUT_AZIMUTHS):
+        for turn in 2 * np.pi * np.arange(count) / count:
+            out.append(np.cos(angle) * normal + np.sin(angle) * (np.cos(turn) * side + np.sin(turn) * other))
+    return np.array(out)
+
+
+def describe_query(vertices, faces, spec=SignatureSpec()) -> Query:
+    """A suspect's descriptors: its whole surface, and the pieces cut off along its own cuts.
+
+    For each planar boundary loop (:func:`cut_planes`) and each direction ``d`` within 16
+    degrees of the loop's normal (:data:`CUT_ANGLES`), the piece of the suspect beyond a plane
+    of normal ``d`` moved just past the whole rim; kept when it holds at least
+    :data:`CUT_MIN_KEEP` of the suspect's area. Where the original continued beyond the cut,
+    that piece is the original's part along ``d`` exactly (the plane meets the surface only
+    inside the suspect), so one of the tilted pieces is close to a stored part.
+    """
+    points, weights = surface_points(vertices, faces, spec.points)
+    labels = np.zeros(len(points), dtype=np.int64)
+    offsets, w = _normalised(points, weights, labels, 1)
+    compute = DESCRIPTORS.get(spec.descriptor).compute
+    whole = np.sqrt(compute(offsets, w, labels, 1, spec)[0])
+    groups = []
+    for normal, rim in cut_planes(vertices, faces):
+        for direction in _tilted(normal):
+            kept = np.flatnonzero(points @ direction >= (rim @ direction).max())
+            if weights[kept].sum() >= CUT_MIN_KEEP:
+                groups.append(kept)
+    if not groups:
+        return Query(whole, np.zeros((0, len(whole))))
+    index = np.concatenate(groups)
+    labels = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
+    offsets, w = _normalised(points[index], weights[index], labels, len(groups))
+    return Query(whole, np.sqrt(compute(offsets, w, labels, len(groups), spec)))
+
+
+def nearest_cut_distances(cuts, stored):
+    """Distance from the nearest of a suspect's cut pieces to the nearest part of each original:
+    ``(n,)`` for ``stored`` (n, parts, size) uint8 and ``cuts`` (k, size) square roots
+    (infinite when ``k`` is 0)."""
+    stored = np.asarray(stored)
+    cuts = np.asarray(cuts, dtype=np.float32)
+    if not len(cuts):
+        return np.full(len(stored), np.inf, dtype=np.float32)
+    parts = decode(stored).reshape(-1, stored.shape[-1])
+    squared = (np.einsum("ij,ij->i", parts, parts)[:, None] - 2 * parts @ cuts.T
+               + np.einsum("ij,ij->i", cuts, cuts)[None, :])
+    return np.sqrt(np.maximum(squared.reshape(len(stored), -1).min(axis=1), 0))
+
+
+def query_distances(query, stored, spec, norms=None, rerank=50):
+    """A suspect's distance to every original, as a catalogue query ranks them.
+
+    Every original by its nearest part (:func:`nearest_part_distances`); the ``rerank`` nearest
+    also by the refined distance (:func:`refined_distance`); when ``query`` is a :class:`Query`
+    with cut pieces, the :data:`CUT_SHORTLIST` nearest also by those
+    (:func:`nearest_cut_distances`). Each original keeps the smallest of its distances. These
+    only lower distances within the shortlist, so ranking the result ranks the shortlist first.
+
+    Parameters
+    ----------
+    query : Query or (size,) array
+        :func:`describe_query` of the suspect, or a whole-surface descriptor alone.
+    stored : (n, parts, size) uint8
+    spec : SignatureSpec
+    norms : (n, parts) float32, optional
+        :func:`squared_norms` of ``stored``.
+    rerank : int
+
+    Returns
+    -------
+    distances : (n,) ndarray of float
+    shortlist : (m,) ndarray of int
+        The originals whose distances were refined, nearest (by the first distance) first.
+    """
+    whole, cuts = (query.whole, query.cuts) if isinstance(query, Query) else (query, ())
+    distances = nearest_part_distances(whole, stored, norms).astype(float)
+    count = min(len(stored), max(rerank or 0, CUT_SHORTLIST if len(cuts) else 0))
+    if not count:
+        return distances, np.zeros(0, dtype=np.int64)
+    shortlist = np.argpartition(distances, count - 1)[:count] if count < len(stored) else np.arange(len(stored))
+    shortlist = shortlist[np.lexsort((shortlist, distances[shortlist]))]
+    if rerank:
+        first = shortlist[:rerank]
+        distances[first] = [refined_distance(whole, stored[i], spec) for i in first]
+    if len(cuts):
+        distances[shortlist] = np.minimum(distances[shortlist], nearest_cut_distances(cuts, stored[shortlist]))
+    return distances, shortlist
 
 
 def describe_suspect(vertices, faces, spec=SignatureSpec()):
