@@ -108,6 +108,7 @@ class Layout:
         self.vertices = vertices
         self.faces = faces
         self.level, self.order = level, order
+        self._readable = None  # resample.readable_vertices, made once
         self.n = len(vertices)
         self.diagonal = bbox_diagonal(vertices)
         self.centre, self._area_vectors = _centroid_and_area_vectors(vertices, faces)
@@ -155,6 +156,11 @@ class Layout:
         # All sections' transforms in one batch: one build instead of one per section and level.
         self.bases = bnbw.Bases(knots, order, level)
         self.packed = np.concatenate([sec.vertices for sec in self.sections])
+        # Each section's vertices are a view of its run of `packed`: the indices once, not twice.
+        start = 0
+        for sec in self.sections:
+            sec.vertices = self.packed[start : start + len(sec.vertices)]
+            start += len(sec.vertices)
         self.slot_bounds = np.concatenate([[0], np.cumsum(self.bases.detail_lengths)])
 
     @property
@@ -193,14 +199,24 @@ class Layout:
     @functools.cached_property
     def face_normals(self):
         """Unit normals of the faces, (3, m) (zero for degenerate faces), made in place of the
-        faces' cross products, which nothing else needs (one (3, m) array less)."""
+        faces' cross products, which nothing else needs (one (3, m) array less); after
+        :meth:`release_face_normals`, made again from the faces (the same values)."""
         vectors, self._area_vectors = self._area_vectors, None
+        if vectors is None and len(self.faces):  # released: the same arithmetic again
+            vectors = _centroid_and_area_vectors(self.vertices, self.faces)[1]
         if vectors is None:  # a point cloud
             return unit_normals(np.zeros((3, 0)))
         size = length(vectors)
         size[size == 0] = 1.0
         vectors /= size
         return vectors
+
+    def release_face_normals(self):
+        """Drop the face normals (48 bytes per face) once the vertex normals are made from them:
+        detection needs them only for the readability test."""
+        self.vertex_normals  # noqa: B018 (made first: it needs them)
+        self.__dict__.pop("face_normals", None)
+        self._area_vectors = None
 
     @functools.cached_property
     def vertex_normals(self):

@@ -29,8 +29,9 @@ MAX_RECORD_BYTES = 1 << 20
 def mesh_hash(vertices, faces):
     """SHA-256 of the geometry: float64 vertices and int64 faces, little endian, C order."""
     digest = hashlib.sha256()
-    digest.update(np.ascontiguousarray(vertices, dtype="<f8").tobytes())
-    digest.update(np.ascontiguousarray(faces, dtype="<i8").tobytes())
+    # The arrays' own buffers (C order, as tobytes() would copy them): no copy of the mesh.
+    digest.update(np.ascontiguousarray(vertices, dtype="<f8"))
+    digest.update(np.ascontiguousarray(faces, dtype="<i8"))
     return digest.hexdigest()
 
 

@@ -74,7 +74,12 @@ def readable_vertices(layout):
     the vertex's fan faces the ray the same way (on a fold seen from the centre, a ray passing a
     hair beside the vertex misses the fan and meets another sheet), and the vertex is not on a
     boundary (where a ray can slip off the edge). Then the ray through the vertex pierces its
-    own fan on the original and on every close copy, which needs no ray casting to check."""
+    own fan on the original and on every close copy, which needs no ray casting to check.
+
+    Made once per layout (a copy each time): the face normals it needs are released after it."""
+    known = getattr(layout, "_readable", None)
+    if known is not None:
+        return known.copy()
     readable = np.zeros(layout.n, dtype=bool)
     faces = layout.faces
     if len(faces) == 0:
@@ -93,8 +98,10 @@ def readable_vertices(layout):
         for v in corners:
             face_cos = dot(chunk_normals, np.take(rays, v, axis=1)) * facing[v]
             folded[v[face_cos < MIN_FAN_COSINE]] = True
+    layout.release_face_normals()  # nothing after this test needs them
     readable[used] = (np.abs(along[used]) >= MIN_COSINE) & ~folded[used]
     readable[boundary_vertices(faces, layout.n)] = False
+    layout._readable = readable.copy()
     return readable
 
 
@@ -144,9 +151,11 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     retry = ~(np.abs(distance - layout.rho[read]) <= accept)
     if retry.any():
         distance[retry] = surface.cast_through(layout.centre, targets[retry], layout.diagonal, accept=accept)
-    resampled = np.full(layout.n, np.nan)
-    resampled[read] = distance
-    deviation = resampled - layout.rho
+    del targets  # (k, 3): not held through the rest
+    deviation = np.full(layout.n, np.nan)
+    deviation[read] = distance
+    deviation -= layout.rho  # in place: the same values as (resampled - rho)
+    del distance
     finite = readable & np.isfinite(deviation)
     median = float(np.median(np.abs(deviation[finite]))) if finite.any() else 0.0
     # Genuine deviations are the watermark plus the attack; much larger ones are hits on
