@@ -209,6 +209,7 @@ def encode_mesh(mesh: MeshData, vertices, out_path, *, allow_float32=False, chec
             raise MeshFileError(out_path, f"cannot encode {fmt.upper()}: {one_line(exc)}") from exc
     else:
         pieces = _FORMAT_MODULES[fmt].encode_new(out_path, v, mesh.faces, None)
+    del v  # the checked copy of the vertices is encoded: not held through the check
     return _checked(out_path, fmt, pieces, check)
 
 
@@ -265,7 +266,9 @@ def encode_new(out_path, vertices, faces, *, vertex_colors=None, allow_float32=F
         before()
     if fmt in FLOAT32_ONLY:
         check_float32(out_path, fmt, v, allow_float32)
-    return _checked(out_path, fmt, _FORMAT_MODULES[fmt].encode_new(out_path, v, f, colors), check)
+    pieces = _FORMAT_MODULES[fmt].encode_new(out_path, v, f, colors)
+    del v, f, colors  # encoded: the checked copies are not held through the check
+    return _checked(out_path, fmt, pieces, check)
 
 
 def _checked(out_path, fmt, pieces, check):
@@ -273,7 +276,10 @@ def _checked(out_path, fmt, pieces, check):
     if check is None:
         return pieces
     data = b"".join(pieces)  # from the pieces' buffers: no copy of each first
-    del pieces  # what only they held (new vertex records) is not kept through the check
+    # Emptied, not only unnamed here: the caller's name for the list would keep its buffers (the
+    # new vertex records, views of the input file's bytes) alive through the check.
+    if isinstance(pieces, list):
+        pieces.clear()
     mesh = _FORMAT_MODULES[fmt].load(out_path, data)
     check_loaded(out_path, mesh)
     check(mesh)
