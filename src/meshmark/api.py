@@ -21,6 +21,7 @@ Examples
 from __future__ import annotations
 
 import os
+import threading
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -30,7 +31,7 @@ import numpy as np
 
 from . import budget, decoding, io, metrics, payload as payloads, schemes, statistics, tamper
 from .errors import MeshFileError, ParameterError, RecordError
-from .geometry import Welded, bbox_diagonal, range_problem
+from .geometry import Welded, bbox_diagonal, bbox_extents, range_problem
 from .io.atomic import JSON_MODE, Transaction, check_target, json_bytes, remove_stale
 from .keys import as_key
 from .record import check_record, load_record, make_record, mesh_hash, record_path_for, verify_record
@@ -255,7 +256,11 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
     # Every file vertex its welded vertex's position (no copy when nothing was welded).
     vertices = embedding.vertices if len(welded.vertices) == len(source.vertices) else embedding.vertices[welded.inverse]
     embedded = time.perf_counter()
-    distortion = {"rms": metrics.vertex_rmse(source.vertices, vertices), "psnr": metrics.psnr(source.vertices, vertices)}
+    # The record's two hashes (hashlib releases the GIL on large buffers) while the distortion
+    # is measured: the same digests, on the other core.
+    hashing = _Hashes(source.vertices, vertices, source.faces)
+    figures = metrics.vertex_figures(source.vertices, vertices)
+    distortion = {"rms": figures["rms"], "psnr": figures["psnr"]}
     _check_precision(source, distortion["rms"], embedding.params.get("strength"))
     notes = []
     if measure and len(source.faces):
@@ -265,7 +270,8 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
         except metrics.Unmeasurable as error:  # within a stated memory bound, or not at all
             notes.append(f"{source.name}: {error}")
             warnings.warn(notes[-1], UserWarning, stacklevel=2)
-    distortion["max"] = float(np.linalg.norm(vertices - source.vertices, axis=1).max()) / bbox_diagonal(source.vertices)
+    distortion["max"] = figures["max"]
+    original_hash, watermarked_hash = hashing.result()
     measured = time.perf_counter()
     record = make_record(
         scheme=chosen.name,
@@ -273,8 +279,8 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
         payload=_payload_record(key, payload),
         centroid=embedding.info.get("centroid", source.vertices.mean(axis=0)),
         diagonal=bbox_diagonal(source.vertices),
-        original={"vertices": len(source.vertices), "faces": len(source.faces), "sha256": mesh_hash(source.vertices, source.faces)},
-        watermarked={"sha256": mesh_hash(vertices, source.faces)},
+        original={"vertices": len(source.vertices), "faces": len(source.faces), "sha256": original_hash},
+        watermarked={"sha256": watermarked_hash},
         key=key,
         distortion=dict(distortion),  # a copy: the record's MAC must not follow later edits
     )
@@ -298,6 +304,29 @@ def embed(mesh, key, *, message=None, bits=payloads.DEFAULT_KEY_BITS, scheme=sch
                 f"messages of at most {info['capacity']['max_message_bytes']} bytes")
     return EmbedResult(vertices, source.faces, record, distortion, info, timing, source.source, key,
                        (source.vertices, source.faces), (welded, embedding.info.get("layout")))
+
+
+class _Hashes:
+    """``mesh_hash`` of the original and of the watermarked mesh, computed on a thread of their
+    own (hashlib works without the GIL on large buffers) while the caller measures; ``result()``
+    waits for both and raises what the thread raised."""
+
+    def __init__(self, original, watermarked, faces):
+        self._digests, self._error = None, None
+        self._thread = threading.Thread(target=self._run, args=(original, watermarked, faces), daemon=True)
+        self._thread.start()
+
+    def _run(self, original, watermarked, faces):
+        try:
+            self._digests = (mesh_hash(original, faces), mesh_hash(watermarked, faces))
+        except BaseException as error:  # handed to the caller
+            self._error = error
+
+    def result(self):
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._digests
 
 
 @dataclass
@@ -528,7 +557,7 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
 
     started = time.perf_counter()
     step("register")
-    if not np.ptp(suspect_mesh.vertices, axis=0).any():
+    if not bbox_extents(suspect_mesh.vertices).any():
         raise MeshFileError(suspect_mesh.name, "has no extent: all its vertices coincide")
     poses = chosen.suspect_poses(
         suspect_mesh.vertices, suspect_mesh.faces, original_mesh.vertices if original_mesh else None,

@@ -95,7 +95,7 @@ THREAD_LIMIT_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_TH
 # from, so that no worker imports anything (a missing optional one is skipped).
 WORKER_PRELOAD = ("meshmark.api", "meshmark.schemes.bnbw", "meshmark.schemes.cho2007", "meshmark.layout",
                   "meshmark.modulation", "meshmark.synthesis", "meshmark.resample", "meshmark.rays",
-                  "meshmark.bnbw", "trimesh", "embreex")
+                  "meshmark.bnbw", "trimesh", "embreex", "scipy.spatial")  # registration imports it on first use
 
 
 class CatalogueError(MeshmarkError):

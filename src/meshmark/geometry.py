@@ -41,11 +41,11 @@ def range_problem(vertices):
     if len(vertices) == 0:
         return None
     vertices = np.asarray(vertices, dtype=float)
-    largest = float(np.abs(vertices).max())
+    largest = float(max(-vertices.min(), vertices.max()))  # the largest |coordinate|, no (n, 3) temporary
     if largest > LARGEST_COORDINATE:
         return (f"coordinates reach {largest:.1e}: beyond {LARGEST_COORDINATE:.0e} the products of coordinates "
                 "overflow double precision; rescale the mesh")
-    extent = float(np.ptp(vertices, axis=0).max())
+    extent = float(bbox_extents(vertices).max())
     if 0 < extent < 1 / LARGEST_COORDINATE:
         return (f"the mesh is only {extent:.1e} across: below {1 / LARGEST_COORDINATE:.0e} the products of its "
                 "sizes underflow double precision; rescale the mesh")
@@ -56,9 +56,14 @@ def bbox_diagonal(vertices):
     """Length of the bounding-box diagonal of (n, 3) points (0 for no points)."""
     if len(vertices) == 0:
         return 0.0
-    # Extents along the rows of the transpose: reducing an (n, 3) array over axis 0 is 10 x slower.
+    return float(np.linalg.norm(bbox_extents(vertices)))
+
+
+def bbox_extents(vertices):
+    """``np.ptp(vertices, axis=0)`` of (n, 3) points, along the rows of the transpose: reducing an
+    (n, 3) array over axis 0 is 10 x slower."""
     coordinates = np.ascontiguousarray(np.asarray(vertices, dtype=float).T)
-    return float(np.linalg.norm(coordinates.max(axis=1) - coordinates.min(axis=1)))
+    return coordinates.max(axis=1) - coordinates.min(axis=1)
 
 
 def corners(vertices, faces):

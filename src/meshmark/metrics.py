@@ -26,9 +26,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pymeshlab
 
 from .errors import ParameterError
+from .geometry import bbox_diagonal
 
 __all__ = ["vertex_rmse", "psnr", "hausdorff", "mrms", "distortion", "moved_distortion", "grid_entries", "Unmeasurable"]
 
@@ -107,7 +107,7 @@ def _faces(faces, n, name="faces"):
 
 
 def _diagonal(vertices):
-    diagonal = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    diagonal = bbox_diagonal(vertices)  # np.linalg.norm(np.ptp(vertices, axis=0)), 5 x faster
     if diagonal == 0:
         raise ParameterError("the original mesh has a zero bounding-box diagonal (all vertices coincide)")
     return diagonal
@@ -141,6 +141,32 @@ def vertex_rmse(v_a, v_b):
     """
     rms, diagonal = _displacement_rms(v_a, v_b)
     return rms / diagonal
+
+
+def vertex_figures(v_original, v_modified):
+    """``rms`` (:func:`vertex_rmse`), ``psnr`` (:func:`psnr`) and ``max`` (the longest vertex
+    displacement / the diagonal), from one pass over the displacements: the same values as the
+    three computed apart.
+
+    Examples
+    --------
+    >>> a = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]); b = a + [[0, 0, 0.1], [0, 0, 0], [0, 0, 0]]
+    >>> figures = vertex_figures(a, b)
+    >>> figures["rms"] == vertex_rmse(a, b), figures["psnr"] == psnr(a, b)
+    (True, True)
+    >>> figures["max"] == float(np.linalg.norm(b - a, axis=1).max()) / math.sqrt(2.0)
+    True
+    """
+    v_a, v_b = _vertices(v_original, "v_a"), _vertices(v_modified, "v_b")
+    if v_a.shape != v_b.shape:
+        raise ParameterError(
+            f"vertex-wise metrics need the same vertex count, got {len(v_a)} and {len(v_b)}"
+        )
+    squared = np.sum((v_a - v_b) ** 2, axis=1)  # as _displacement_rms and np.linalg.norm sum them
+    rms, diagonal = float(np.sqrt(np.mean(squared))), _diagonal(v_a)
+    return {"rms": rms / diagonal, "psnr": math.inf if rms == 0 else 20.0 * math.log10(diagonal / rms),
+            # sqrt is monotone and correctly rounded: the root of the largest is the largest root
+            "max": float(np.sqrt(squared.max())) / diagonal}
 
 
 def psnr(v_original, v_modified):
@@ -186,6 +212,8 @@ def _distance_to_surface(points, vertices, faces, origin):
     points, vertices = points - origin, vertices - origin
     # The search radius must exceed every possible distance, or far points get clipped.
     reach = 4.0 * max(np.abs(points).max(), np.abs(vertices).max()) + 1.0
+    import pymeshlab  # here: only this fallback needs MeshLab (0.1-0.2 s to import)
+
     meshset = pymeshlab.MeshSet()
     meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=points))
     meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))

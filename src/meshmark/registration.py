@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from itertools import permutations, product
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .errors import ParameterError
 from .geometry import bbox_diagonal, corners, cross, length, unit_normals, vertex_normals
@@ -414,6 +413,14 @@ def _as_faces(name, values, vertex_count, required):
     return faces
 
 
+def _kd_tree(points, **options):
+    """scipy's cKDTree, imported on first use: embedding's read-back, which never registers,
+    does not pay for importing scipy.spatial (about 0.1 s)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points, **options)
+
+
 def _query(tree, points, **options):
     """Nearest-neighbour query; threads only pay off for large batches."""
     return tree.query(points, workers=pool_threads() if len(points) > 5_000 else 1, **options)
@@ -580,7 +587,7 @@ class _SurfacePoints:
         self.points = points
         self.normals = normals
         self.has_normal = np.any(normals != 0, axis=1)
-        self.tree = cKDTree(points, balanced_tree=False, compact_nodes=False) if tree is None else tree
+        self.tree = _kd_tree(points, balanced_tree=False, compact_nodes=False) if tree is None else tree
 
     def match(self, query, bound=np.inf):
         """Nearest surface point of each query point: residuals, offsets, normals, flags.
@@ -647,7 +654,7 @@ class _Target:
         if areas.sum() <= 0:
             raise ParameterError("original_faces have no surface area")
         vertex_normals = _vertex_normals(len(vertices), faces, face_normals, areas)
-        self.vertex_tree = cKDTree(vertices, balanced_tree=False, compact_nodes=False)
+        self.vertex_tree = _kd_tree(vertices, balanced_tree=False, compact_nodes=False)
 
         # Fine stage: vertices (exact copies land on them) plus surface samples carrying
         # their face's normal, so that point-to-plane distances are exact for re-meshed

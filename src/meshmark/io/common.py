@@ -167,13 +167,15 @@ def check_loaded(path, mesh):
     v = mesh.vertices
     if len(v) == 0:
         raise MeshFileError(path, "holds no vertices")
-    finite = np.isfinite(v).all(axis=1)
-    if not finite.all():
+    # Whole-array minimum and maximum first (NaN and infinities reach them): the row by row
+    # search only when something is wrong, to name the first bad row.
+    if not (np.isfinite(v.min()) and np.isfinite(v.max())):
+        finite = np.isfinite(v).all(axis=1)
         i = int(np.argmin(finite))
         raise MeshFileError(path, f"vertex {i} has a non-finite coordinate {v[i].tolist()}")
     f = mesh.faces
-    bad = (f < 0) | (f >= len(v))
-    if bad.any():
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        bad = (f < 0) | (f >= len(v))
         j = int(np.argmax(bad.any(axis=1)))
         k = int(f[j][bad[j]][0])
         raise MeshFileError(path, f"face {j} refers to vertex {k} but the file has only {len(v)} vertices")
