@@ -352,7 +352,7 @@ def retrieval(args):
 
 def _cut_parameters():
     """A short hash of the query-side cut parameters (``signature.CUT_*``), for the cache's name."""
-    key = json.dumps([sg.CUT_ANGLES, sg.CUT_AZIMUTHS, sg.CUT_MIN_KEEP])
+    key = json.dumps([sg.CUT_ANGLES, sg.CUT_AZIMUTHS, sg.CUT_MIN_KEEP, sg.CUT_PLANES, "planes: trimmed fit, coplanar loops joined"])
     return hashlib.sha256(key.encode()).hexdigest()[:8]
 
 

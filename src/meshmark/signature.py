@@ -114,7 +114,9 @@ CUT_SHORTLIST = 200
 _CUT_MIN_VERTICES = 12
 _CUT_MIN_SPAN = 0.05
 _CUT_FLATNESS = 0.05
-_CUT_MAX_PLANES = 4
+_CUT_SAME_PLANE = np.cos(np.radians(5.0))  # loops whose planes are this parallel (and 1 % apart) are one cut
+#: Cuts whose pieces a query describes (the widest first): 49 pieces each.
+CUT_PLANES = 1
 
 
 def _chunk(stored):
@@ -462,14 +464,16 @@ def cut_planes(vertices, faces):
     """The planes of a mesh's planar boundary loops (where a copy was cut by a plane).
 
     Vertices at one position count as one (an STL file repeats them). A loop counts when it has
-    at least 12 vertices, spans at least 5 % of the diagonal and is flat: its spread out of its
-    best-fitting plane is under 5 % of its spread in it. At most the four widest loops.
+    at least 12 vertices, spans at least 5 % of the diagonal and at least half of it is flat: its
+    spread out of its best-fitting plane under 5 % of its spread in it (a cut that met a hole of
+    the original is one loop, part of it off the plane). Loops in one plane (a cut through two
+    limbs) are one cut.
 
     Returns
     -------
     list of (normal, rim)
-        ``normal`` (3,) unit, pointing from the plane into the mesh (towards its centroid);
-        ``rim`` (k, 3) the loop's vertices.
+        The widest cut first. ``normal`` (3,) unit, pointing from the plane into the mesh
+        (towards its centroid); ``rim`` (k, 3) the loops' vertices on the plane.
     """
     vertices = np.asarray(vertices, dtype=float)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -493,20 +497,55 @@ def cut_planes(vertices, faces):
     _, loop = connected_components(graph, directed=False)
     on = np.unique(np.concatenate([a, b]))
     centre = points.mean(axis=0)
-    found = []
-    for label in np.unique(loop[on]):
-        rim = points[on[loop[on] == label]]
-        if len(rim) < _CUT_MIN_VERTICES:
-            continue
-        middle = rim.mean(axis=0)
-        _, spread, axes = np.linalg.svd(rim - middle, full_matrices=False)
-        in_plane = spread[:2].mean() / np.sqrt(len(rim))
-        if spread[2] > _CUT_FLATNESS * spread[:2].mean() or in_plane < _CUT_MIN_SPAN * diagonal:
-            continue
-        normal = axes[2] if (centre - middle) @ axes[2] >= 0 else -axes[2]
-        found.append((in_plane, normal, rim))
-    found.sort(key=lambda item: -item[0])
-    return [(normal, rim) for _, normal, rim in found[:_CUT_MAX_PLANES]]
+    # Only loops long enough to be a cut are looked at (a copy whose triangles share no vertex
+    # has one tiny loop per triangle).
+    sizes = np.bincount(loop[on])
+    long_enough = np.flatnonzero(sizes >= _CUT_MIN_VERTICES)
+    members = on[np.isin(loop[on], long_enough)]
+    order = np.argsort(loop[members], kind="stable")
+    members = members[order]
+    starts = np.searchsorted(loop[members], long_enough)
+    ends = np.append(starts[1:], len(members))
+    flat = [plane for start, end in zip(starts, ends)
+            for plane in [_flat_part(points[members[start:end]], diagonal)] if plane is not None]
+    # Loops in one plane are one cut (a cut through two limbs leaves two loops): their rims join.
+    flat.sort(key=lambda plane: -plane[0])
+    groups = []
+    for _, normal, rim in flat:
+        for group in groups:
+            if abs(group[0] @ normal) >= _CUT_SAME_PLANE and abs((rim.mean(axis=0) - group[1][0].mean(axis=0)) @ group[0]) <= 0.01 * diagonal:
+                group[1].append(rim)
+                break
+        else:
+            groups.append((normal, [rim]))
+    out = []
+    for normal, rims in groups:
+        rim = np.concatenate(rims)
+        out.append((normal if (centre - rim.mean(axis=0)) @ normal >= 0 else -normal, rim))
+    return out
+
+
+def _flat_part(rim, diagonal):
+    """``(in-plane spread, normal, the loop's vertices on the plane)`` when most of a boundary
+    loop lies in one plane (a cut that met a hole of the original joins its loop: the plane is
+    fitted again to the nearest 70 % until it is flat), else None."""
+    if len(rim) < _CUT_MIN_VERTICES:
+        return None
+    kept = rim
+    for _ in range(4):
+        middle = kept.mean(axis=0)
+        _, spread, axes = np.linalg.svd(kept - middle, full_matrices=False)
+        distance = np.abs((rim - middle) @ axes[2])
+        if spread[2] <= _CUT_FLATNESS * spread[:2].mean():
+            break
+        kept = rim[distance <= np.quantile(distance, 0.7)]
+    else:
+        return None
+    in_plane = spread[:2].mean() / np.sqrt(len(kept))
+    on_plane = rim[distance <= 3 * spread[2] / np.sqrt(len(kept)) + 1e-12 * diagonal]
+    if len(on_plane) < max(_CUT_MIN_VERTICES, len(rim) // 2) or in_plane < _CUT_MIN_SPAN * diagonal:
+        return None
+    return in_plane, axes[2], on_plane
 
 
 def _tilted(normal):
@@ -537,7 +576,7 @@ def describe_query(vertices, faces, spec=SignatureSpec()) -> Query:
     compute = DESCRIPTORS.get(spec.descriptor).compute
     whole = np.sqrt(compute(offsets, w, labels, 1, spec)[0])
     groups = []
-    for normal, rim in cut_planes(vertices, faces):
+    for normal, rim in cut_planes(vertices, faces)[:CUT_PLANES]:
         for direction in _tilted(normal):
             kept = np.flatnonzero(points @ direction >= (rim @ direction).max())
             if weights[kept].sum() >= CUT_MIN_KEEP:
