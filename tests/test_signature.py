@@ -174,3 +174,18 @@ def test_a_copy_without_a_cut_is_queried_by_its_whole_surface_alone(blob):
     assert query.cuts.shape == (0, SPEC.size)
     assert np.allclose(query.whole, sg.describe_suspect(*attacks.apply("noise:0.003+similarity", *blob, seed=1), SPEC))
     assert np.isinf(sg.nearest_cut_distances(query.cuts, sg.encode(sg.describe(*blob, SPEC))[None])).all()
+
+
+def test_a_cut_through_a_hole_of_the_original_is_still_found(blob):
+    vertices, faces = blob
+    normal = np.array([0.0, 0.6, 0.8])
+    height = vertices @ normal
+    level = np.quantile(height, 0.3)  # where crop:0.3 along this normal will cut
+    # A hole in the original, straddling that level.
+    centre = vertices[np.argmin(np.abs(height - level) + 10 * (vertices[:, 0] < 0))]
+    near = np.linalg.norm(vertices - centre, axis=1) < 0.15 * np.linalg.norm(np.ptp(vertices, axis=0))
+    holed = faces[~near[faces].any(axis=1)]
+    cropped = attacks.apply("crop:ratio=0.3,normal=0,0.6,0.8", vertices, holed)
+    (found, rim), = sg.cut_planes(*cropped)
+    assert _angle(found, normal) < 3
+    assert np.abs(rim @ normal - level).max() < 0.05 * np.linalg.norm(np.ptp(vertices, axis=0))
