@@ -72,6 +72,9 @@ SIGNATURES = {
     "sh, parts, refined, cuts (chosen)": sg.SignatureSpec(),
     "sh, parts, refined": sg.SignatureSpec(),
     "sh, parts": sg.SignatureSpec(),
+    # The same bytes spent on more cut directions, without cut pieces (a sweep of 9 layouts in
+    # docs/catalogue.md; this one was its best).
+    "sh, parts, refined (70 x 3 parts, 3 shells x 6)": sg.SignatureSpec(directions=70, shells=(0.8, 1.2), degrees=6),
     "sh, parts, refined (first: 26 x 3 parts, 5 shells x 8)": sg.SignatureSpec(**FIRST),
     "sh, global": sg.SignatureSpec(**dict(FIRST, directions=0)),
     "cdh, parts (26 x 3)": sg.SignatureSpec(descriptor="cdh", **FIRST),
@@ -79,7 +82,8 @@ SIGNATURES = {
     "d2, global": sg.SignatureSpec(descriptor="d2", **dict(FIRST, directions=0)),
 }
 CHOSEN = "sh, parts, refined, cuts (chosen)"
-REFINED = {CHOSEN, "sh, parts, refined", "sh, parts, refined (first: 26 x 3 parts, 5 shells x 8)"}
+REFINED = {CHOSEN, "sh, parts, refined", "sh, parts, refined (70 x 3 parts, 3 shells x 6)",
+           "sh, parts, refined (first: 26 x 3 parts, 5 shells x 8)"}
 #: Rows whose queries also use the suspect's own cut pieces (``signature.describe_query``).
 WITH_CUTS = {CHOSEN}
 #: Originals that are one shape: a search that finds the other one of a pair has found it
@@ -323,7 +327,8 @@ def retrieval(args):
 
     queries = query_labels(args.seeds)
     rows = {}
-    for label, spec in list(SIGNATURES.items())[:args.rows]:
+    chosen_rows = [label for label in SIGNATURES if not args.only or label in args.only.split(";")][:args.rows]
+    for label, spec in ((label, SIGNATURES[label]) for label in chosen_rows):
         key = json.dumps(spec.to_dict(), sort_keys=True)
         tag = f"sig-{hashlib.sha256(key.encode()).hexdigest()[:12]}-{args.distractors}-{args.near}-{args.seeds}"
         t = time.perf_counter()
@@ -433,7 +438,7 @@ def _print_retrieval(rows, queries, args):
             print(f"| {label} | " + " | ".join(cells) + f" | {1000 * median:.0f} |")
         # How many candidates the detector must try (meshmark detect --candidates): the share of
         # the issue's attacked copies whose original is within the first k, for the chosen one.
-        ranks = rows[CHOSEN][set_name][0] if set_name in rows[CHOSEN] else []
+        ranks = rows[CHOSEN][set_name][0] if CHOSEN in rows and set_name in rows[CHOSEN] else []
         chosen = np.array([r for a, r, _ in ranks if a in issue])
         if len(chosen):
             print(f"\n{CHOSEN}, the issue's attacks ({len(chosen)} copies): true original within the first k: "
@@ -690,6 +695,7 @@ def main():
     r.add_argument("--seed-offset", type=int, default=0,
                    help="query copies made with seeds from this one on (the stored signatures stay those cached)")
     r.add_argument("--rows", type=int, default=len(SIGNATURES), help="only the first ROWS signatures of the table")
+    r.add_argument("--only", default="", help="only these signatures of the table (labels separated by ';')")
     r.set_defaults(run=retrieval)
     i = sub.add_parser("identify")
     i.add_argument("--work", required=True)
