@@ -189,3 +189,16 @@ def test_a_cut_through_a_hole_of_the_original_is_still_found(blob):
     (found, rim), = sg.cut_planes(*cropped)
     assert _angle(found, normal) < 3
     assert np.abs(rim @ normal - level).max() < 0.05 * np.linalg.norm(np.ptp(vertices, axis=0))
+
+
+def test_a_large_index_scanned_by_threads_gives_the_serial_distances(monkeypatch):
+    rng = np.random.default_rng(1)
+    stored = rng.integers(0, 256, size=(80_000, 7, 12), dtype=np.uint8)  # 17 blocks: threads scan it
+    query = rng.random(12).astype(np.float32)
+    monkeypatch.setenv("MESHMARK_THREADS", "2")
+    threaded = sg.nearest_part_distances(query, stored)
+    monkeypatch.setenv("MESHMARK_THREADS", "1")
+    serial = sg.nearest_part_distances(query, stored)
+    assert np.array_equal(threaded, serial)
+    brute = np.sqrt(((sg.decode(stored[:500]) - query) ** 2).sum(axis=-1)).min(axis=1)
+    assert np.allclose(threaded[:500], brute, atol=1e-4)
