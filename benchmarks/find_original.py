@@ -290,12 +290,7 @@ def _cached(work, name, make, near=0):
         if larger:
             with np.load(larger[0], allow_pickle=False) as data:
                 return dict({k: data[k] for k in data.files}, near=data["near"][:near])
-    if path.is_file():
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    value = make()
-    np.savez(path, **value)
-    return value
+    return _cached_file(path, make)
 
 
 def _signatures(items, spec, describe):
@@ -340,13 +335,13 @@ def retrieval(args):
         }, near=args.near)
         cuts = None
         if args.seed_offset:  # fresh copies (other seeds) against the same stored signatures
-            fresh = _cached_cuts(work / f"queries-{tag}-from{args.seed_offset}-{_cut_parameters()}.npz",
+            fresh = _cached_file(work / f"queries-{tag}-from{args.seed_offset}-{_cut_parameters()}.npz",
                                  lambda: _fresh_queries(args.seeds, args.seed_offset, spec))
             data = dict(data, queries=fresh["whole"])
             made_cuts = fresh
         elif label in WITH_CUTS:
             # The query side only (the stored signatures are the same): cached apart.
-            made_cuts = _cached_cuts(work / f"cuts-{tag}-{_cut_parameters()}.npz", lambda: _query_cuts(inputs()["queries"], spec))
+            made_cuts = _cached_file(work / f"cuts-{tag}-{_cut_parameters()}.npz", lambda: _query_cuts(inputs()["queries"], spec))
         if label in WITH_CUTS:
             cuts = np.split(made_cuts["cuts"], np.cumsum(made_cuts["counts"])[:-1])
         print(f"{label}: signatures in {time.perf_counter() - t:.0f} s", file=sys.stderr)
@@ -361,7 +356,8 @@ def _cut_parameters():
     return hashlib.sha256(key.encode()).hexdigest()[:8]
 
 
-def _cached_cuts(path, make):
+def _cached_file(path, make):
+    """The arrays saved at ``path``, made and saved if missing."""
     if path.is_file():
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
