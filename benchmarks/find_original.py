@@ -402,7 +402,7 @@ def _rank(data, names, far, near, queries, spec, refine, cuts=None):
         for k, ((name, attack), whole) in enumerate(zip(queries, data["queries"])):
             query = sg.Query(whole, cuts[k]) if cuts is not None else whole
             t = time.perf_counter()
-            d, _ = sg.query_distances(query, stored, spec, norms, rerank=RERANK if refine else 0)
+            d = sg.query_distances(query, stored, spec, norms, rerank=RERANK if refine else 0)
             times.append(time.perf_counter() - t)
             order = np.argsort(d, kind="stable")
             rank = next(r for r, j in enumerate(order) if j < len(names) and same_shape(names[j], name))

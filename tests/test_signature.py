@@ -165,7 +165,7 @@ def test_the_cut_pieces_bring_a_copy_cut_between_the_stored_directions_nearer_it
     whole = float(sg.nearest_part_distances(query.whole, stored[None])[0])
     cut = float(sg.nearest_cut_distances(query.cuts, stored[None])[0])
     assert cut < 0.6 * whole
-    distances, _ = sg.query_distances(query, stored[None], SPEC)
+    distances = sg.query_distances(query, stored[None], SPEC)
     assert distances[0] <= min(cut, sg.refined_distance(query.whole, stored, SPEC)) + 1e-6
 
 

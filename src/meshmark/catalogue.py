@@ -322,11 +322,10 @@ class Catalogue:
             return []
         if self._norms is None:
             self._norms = signatures.squared_norms(self.signatures)
-        distances, shortlist = signatures.query_distances(descriptor, self.signatures, self.spec, self._norms, rerank)
-        if len(shortlist) < top:  # the best of the shortlist are the best of all
-            shortlist = np.argpartition(distances, min(top, len(self)) - 1)[:top] if top < len(self) else np.arange(len(self))
+        distances = signatures.query_distances(descriptor, self.signatures, self.spec, self._norms, rerank)
+        best = np.argpartition(distances, top - 1)[:top] if top < len(self) else np.arange(len(self))
         # Ties (identical originals) keep the index's order.
-        best = shortlist[np.lexsort((shortlist, distances[shortlist]))][:top]
+        best = best[np.lexsort((best, distances[best]))]
         return [Match(rank, float(distances[i]), self.entries[i]) for rank, i in enumerate(best)]
 
     def identify(self, suspect, key, **options):

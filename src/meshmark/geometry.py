@@ -113,8 +113,8 @@ def vertex_normals(face_vectors, faces, n):
     return unit_normals(normals)
 
 
-def boundary_vertices(faces, n):
-    """Vertices on an edge used by only one triangle."""
+def boundary_edges(faces, n):
+    """Edges used by only one triangle, as (k, 2) vertex pairs (smaller index first)."""
     faces = np.asarray(faces)
     m = len(faces)
     keys = np.empty(3 * m, dtype=np.int64)
@@ -129,7 +129,12 @@ def boundary_vertices(faces, n):
     lone[1:] &= keys[1:] != keys[:-1]
     lone[:-1] &= keys[:-1] != keys[1:]
     keys = keys[lone]
-    return np.unique(np.concatenate([keys // n, keys % n]))
+    return np.stack([keys // n, keys % n], axis=1)
+
+
+def boundary_vertices(faces, n):
+    """Vertices on an edge used by only one triangle."""
+    return np.unique(boundary_edges(faces, n))
 
 
 @dataclass

@@ -72,6 +72,7 @@ from scipy.spatial import ConvexHull
 
 from ._threads import pool_threads
 from .errors import ParameterError
+from .geometry import bbox_diagonal, boundary_edges
 from .registry import Registry
 
 __all__ = [
@@ -480,35 +481,34 @@ def cut_planes(vertices, faces):
     """
     vertices = np.asarray(vertices, dtype=float)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    if not len(faces):
+    diagonal = bbox_diagonal(vertices)
+    if not len(faces) or not diagonal > 0:
         return []
-    diagonal = float(np.linalg.norm(np.ptp(vertices, axis=0)))
-    if not diagonal > 0:
-        return []
-    # Weld by position on a grid of 2^-20 of the diagonal (three 21-bit keys fit one int64).
+    # Welded by position on a grid of 2^-20 of the diagonal (three 21-bit keys fit one int64), not
+    # exactly as geometry.Welded does for embedding: an STL copy repeats every vertex, and a copy
+    # written with fewer digits (or a seam of the original) has near-duplicates that an exact
+    # weld would leave as boundary edges.
     cells = np.floor((vertices - vertices.min(axis=0)) / diagonal * (1 << 20)).astype(np.int64)
     _, first, welded = np.unique((cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2],
                                  return_index=True, return_inverse=True)
     points, faces = vertices[first], welded.reshape(-1)[faces]
     # Vertices on a boundary first, in O(n): around an inner vertex of an oriented surface every
     # neighbour is reached once by an edge leaving it and once by an edge arriving, so random
-    # weights of the neighbours cancel; elsewhere they do not (almost surely). Only the faces at
-    # such vertices (a few hundred at a cut, all of them on a badly oriented mesh) are searched
-    # for boundary edges.
+    # weights of the neighbours cancel; elsewhere they do not (almost surely; a boundary vertex
+    # missed by a coincidence of the weights only breaks a cut's rim). The edge search then
+    # sorts the edges of the faces at such vertices (a few hundred at a cut) instead of all.
     weight = np.random.default_rng(0).random(len(points))
     tails, heads = faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
     balance = np.bincount(tails, weight[heads], len(points)) - np.bincount(heads, weight[tails], len(points))
     suspicious = np.abs(balance) > 1e-9
     if not suspicious.any():
         return []
-    faces = faces[suspicious[faces].any(axis=1)]  # every face of an edge between two of them
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    # Every face of an edge between two such vertices is kept, so those edges are counted right.
+    edges = boundary_edges(faces[suspicious[faces].any(axis=1)], len(points))
     edges = edges[suspicious[edges].all(axis=1)]
-    keys, counts = np.unique(edges[:, 0] * len(points) + edges[:, 1], return_counts=True)
-    boundary = keys[counts == 1]
-    if not len(boundary):
+    if not len(edges):
         return []
-    a, b = boundary // len(points), boundary % len(points)
+    a, b = edges[:, 0], edges[:, 1]
     graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(points), len(points)))
     _, loop = connected_components(graph, directed=False)
     on = np.unique(np.concatenate([a, b]))
@@ -526,16 +526,16 @@ def cut_planes(vertices, faces):
             for plane in [_flat_part(points[members[start:end]], diagonal)] if plane is not None]
     # Loops in one plane are one cut (a cut through two limbs leaves two loops): their rims join.
     flat.sort(key=lambda plane: -plane[0])
-    groups = []
+    groups = []  # (normal, a point of the plane, rims), widest first
     for _, normal, rim in flat:
-        for group in groups:
-            if abs(group[0] @ normal) >= _CUT_SAME_PLANE and abs((rim.mean(axis=0) - group[1][0].mean(axis=0)) @ group[0]) <= 0.01 * diagonal:
-                group[1].append(rim)
-                break
+        same = [g for g in groups if abs(g[0] @ normal) >= _CUT_SAME_PLANE
+                and abs((rim.mean(axis=0) - g[1]) @ g[0]) <= 0.01 * diagonal]
+        if same:
+            same[0][2].append(rim)
         else:
-            groups.append((normal, [rim]))
+            groups.append((normal, rim.mean(axis=0), [rim]))
     out = []
-    for normal, rims in groups:
+    for normal, _, rims in groups:
         rim = np.concatenate(rims)
         out.append((normal if (centre - rim.mean(axis=0)) @ normal >= 0 else -normal, rim))
     return out
@@ -587,10 +587,7 @@ def describe_query(vertices, faces, spec=SignatureSpec()) -> Query:
     inside the suspect), so one of the tilted pieces is close to a stored part.
     """
     points, weights = surface_points(vertices, faces, spec.points)
-    labels = np.zeros(len(points), dtype=np.int64)
-    offsets, w = _normalised(points, weights, labels, 1)
-    compute = DESCRIPTORS.get(spec.descriptor).compute
-    whole = np.sqrt(compute(offsets, w, labels, 1, spec)[0])
+    whole = _whole(points, weights, spec)
     groups = []
     for normal, rim in cut_planes(vertices, faces)[:CUT_PLANES]:
         for direction in _tilted(normal):
@@ -602,7 +599,7 @@ def describe_query(vertices, faces, spec=SignatureSpec()) -> Query:
     index = np.concatenate(groups)
     labels = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
     offsets, w = _normalised(points[index], weights[index], labels, len(groups))
-    return Query(whole, np.sqrt(compute(offsets, w, labels, len(groups), spec)))
+    return Query(whole, np.sqrt(DESCRIPTORS.get(spec.descriptor).compute(offsets, w, labels, len(groups), spec)))
 
 
 def nearest_cut_distances(cuts, stored):
@@ -625,8 +622,7 @@ def query_distances(query, stored, spec, norms=None, rerank=50):
     Every original by its nearest part (:func:`nearest_part_distances`); the ``rerank`` nearest
     also by the refined distance (:func:`refined_distance`); when ``query`` is a :class:`Query`
     with cut pieces, the :data:`CUT_SHORTLIST` nearest also by those
-    (:func:`nearest_cut_distances`). Each original keeps the smallest of its distances. These
-    only lower distances within the shortlist, so ranking the result ranks the shortlist first.
+    (:func:`nearest_cut_distances`). Each original keeps the smallest of its distances.
 
     Parameters
     ----------
@@ -640,15 +636,13 @@ def query_distances(query, stored, spec, norms=None, rerank=50):
 
     Returns
     -------
-    distances : (n,) ndarray of float
-    shortlist : (m,) ndarray of int
-        The originals whose distances were refined, nearest (by the first distance) first.
+    (n,) ndarray of float
     """
     whole, cuts = (query.whole, query.cuts) if isinstance(query, Query) else (query, ())
     distances = nearest_part_distances(whole, stored, norms).astype(float)
     count = min(len(stored), max(rerank or 0, CUT_SHORTLIST if len(cuts) else 0))
     if not count:
-        return distances, np.zeros(0, dtype=np.int64)
+        return distances
     shortlist = np.argpartition(distances, count - 1)[:count] if count < len(stored) else np.arange(len(stored))
     shortlist = shortlist[np.lexsort((shortlist, distances[shortlist]))]
     if rerank:
@@ -656,13 +650,17 @@ def query_distances(query, stored, spec, norms=None, rerank=50):
         distances[first] = [refined_distance(whole, stored[i], spec) for i in first]
     if len(cuts):
         distances[shortlist] = np.minimum(distances[shortlist], nearest_cut_distances(cuts, stored[shortlist]))
-    return distances, shortlist
+    return distances
 
 
 def describe_suspect(vertices, faces, spec=SignatureSpec()):
     """The descriptor of a suspect's whole surface (it is compared with every part), as
     square roots (the space :func:`nearest_part_distances` measures in)."""
-    points, weights = surface_points(vertices, faces, spec.points)
+    return _whole(*surface_points(vertices, faces, spec.points), spec)
+
+
+def _whole(points, weights, spec):
+    """The square-root descriptor of a whole quadrature."""
     labels = np.zeros(len(points), dtype=np.int64)
     offsets, w = _normalised(points, weights, labels, 1)
     return np.sqrt(DESCRIPTORS.get(spec.descriptor).compute(offsets, w, labels, 1, spec)[0])
