@@ -227,34 +227,58 @@ def surface_points(vertices, faces, points=4096):
     """
     vertices = np.asarray(vertices, dtype=float)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    # Coordinate-major: every array below is one contiguous row per coordinate (gathering and
+    # combining (m, 3) rows is 3-5 x slower on 10^5+ faces). The cross product and norms are
+    # written out in numpy's own order of operations, so the bits are those of np.cross and
+    # np.linalg.norm on rows.
+    coordinates = np.ascontiguousarray(vertices.T)
+    a, b, c = (np.take(coordinates, corner, axis=1) for corner in np.ascontiguousarray(faces.T))
+    u, w = b - a, c - a
+    cross = np.stack([u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]])
+    areas = 0.5 * np.sqrt(_squared_lengths(cross))
     good = np.isfinite(areas) & (areas > 0)
     if not good.any():
         raise ParameterError("the mesh has no triangle of positive area: it has no surface to describe")
-    a, b, c, areas = a[good], b[good], c[good], areas[good]
+    if not good.all():
+        a, b, c, u, w, areas = a[:, good], b[:, good], c[:, good], u[:, good], w[:, good], areas[good]
     total = areas.sum()
     step = np.sqrt(total / points)
-    longest = np.maximum.reduce([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
-                                 np.linalg.norm(a - c, axis=1)])
+    # sqrt is monotonic, so the longest edge's length is the root of the largest square.
+    longest = np.sqrt(np.maximum.reduce([_squared_lengths(u), _squared_lengths(c - b), _squared_lengths(w)]))
     splits = np.clip(np.ceil(longest / step).astype(np.int64), 1, _MAX_SPLIT)
-    centres, weights = [(a + b + c)[splits == 1] / 3], [areas[splits == 1]]
-    for k in np.unique(splits[splits > 1]):
+    single = splits == 1
+    centres = (a + b + c) / 3
+    centres, weights = [centres if single.all() else centres[:, single]], [areas[single]]
+    for k in np.unique(splits[~single]):
         chosen = splits == k
         u, w = _subtriangle_centroids(int(k))
-        ca, cb, cc = a[chosen], b[chosen], c[chosen]
+        ca, cb, cc = a[:, chosen].T, b[:, chosen].T, c[:, chosen].T
         pieces = ca[:, None, :] + u[None, :, None] * (cb - ca)[:, None, :] + w[None, :, None] * (cc - ca)[:, None, :]
-        centres.append(pieces.reshape(-1, 3))
+        centres.append(pieces.reshape(-1, 3).T)
         weights.append(np.repeat(areas[chosen] / (k * k), k * k))
-    centres, weights = np.concatenate(centres), np.concatenate(weights)
-    low = centres.min(axis=0)
-    cells = np.floor((centres - low) / step).astype(np.int64)
-    span = cells.max(axis=0) + 1
-    keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
-    _, voxel = np.unique(keys, return_inverse=True)
+    centres, weights = np.concatenate(centres, axis=1), np.concatenate(weights)
+    cells = [np.floor((row - row.min()) / step).astype(np.int64) for row in centres]
+    span = [int(cell.max()) + 1 for cell in cells]
+    keys = (cells[0] * span[1] + cells[1]) * span[2] + cells[2]
+    voxel = _dense_ranks(keys, span[0] * span[1] * span[2])
     mass = np.bincount(voxel, weights)
-    merged = np.stack([np.bincount(voxel, weights * centres[:, axis]) for axis in range(3)], axis=1) / mass[:, None]
+    merged = np.stack([np.bincount(voxel, weights * row) for row in centres], axis=1) / mass[:, None]
     return merged, mass / mass.sum()
+
+
+def _squared_lengths(rows):
+    """``x*x + y*y + z*z`` of three rows, summed in that order (as np.linalg.norm sums)."""
+    x, y, z = rows
+    return x * x + y * y + z * z
+
+
+def _dense_ranks(keys, bound):
+    """The rank of each key among the distinct keys (``np.unique``'s inverse), for keys in
+    ``[0, bound)``: by counting when the range is small (no sort), else by sorting."""
+    if bound > 4 * len(keys) + (1 << 20):
+        return np.unique(keys, return_inverse=True)[1].reshape(-1)
+    occupied = np.bincount(keys, minlength=bound) > 0
+    return (np.cumsum(occupied) - 1)[keys]
 
 
 def _subtriangle_centroids(k):
@@ -484,6 +508,8 @@ def cut_planes(vertices, faces):
     diagonal = bbox_diagonal(vertices)
     if not len(faces) or not diagonal > 0:
         return []
+    if not _unbalanced(faces, len(vertices)).any():
+        return []  # closed as it is (the test below); welding only joins vertices, so it stays closed
     # Welded by position on a grid of 2^-20 of the diagonal (three 21-bit keys fit one int64), not
     # exactly as geometry.Welded does for embedding: an STL copy repeats every vertex, and a copy
     # written with fewer digits (or a seam of the original) has near-duplicates that an exact
@@ -497,10 +523,7 @@ def cut_planes(vertices, faces):
     # weights of the neighbours cancel; elsewhere they do not (almost surely; a boundary vertex
     # missed by a coincidence of the weights only breaks a cut's rim). The edge search then
     # sorts the edges of the faces at such vertices (a few hundred at a cut) instead of all.
-    weight = np.random.default_rng(0).random(len(points))
-    tails, heads = faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
-    balance = np.bincount(tails, weight[heads], len(points)) - np.bincount(heads, weight[tails], len(points))
-    suspicious = np.abs(balance) > 1e-9
+    suspicious = _unbalanced(faces, len(points))
     if not suspicious.any():
         return []
     # Every face of an edge between two such vertices is kept, so those edges are counted right.
@@ -539,6 +562,15 @@ def cut_planes(vertices, faces):
         rim = np.concatenate(rims)
         out.append((normal if (centre - rim.mean(axis=0)) @ normal >= 0 else -normal, rim))
     return out
+
+
+def _unbalanced(faces, count):
+    """Vertices that may lie on a boundary (see :func:`cut_planes`): True where random weights
+    of the neighbours reached by edges leaving a vertex and by edges arriving at it differ."""
+    weight = np.random.default_rng(0).random(count)
+    tails, heads = faces.reshape(-1), faces[:, [1, 2, 0]].reshape(-1)
+    balance = np.bincount(tails, weight[heads], count) - np.bincount(heads, weight[tails], count)
+    return np.abs(balance) > 1e-9
 
 
 def _flat_part(rim, diagonal):
