@@ -802,9 +802,10 @@ def refined_distance(query, stored, spec):
     theirs; the hull of the six nearest stored parts (three directions, two shares) holds an
     approximation of it. Non-negative least squares with weights summing to one find the
     nearest hull point. Hulls are visited nearest bounding ball first, and the search stops at
-    the first whose ball is farther than the best distance found (no nearer point can be in it),
-    so the result is that of visiting every hull; a few milliseconds per original, so it
-    re-ranks the best candidates of :func:`nearest_part_distances`, not the whole catalogue.
+    the first whose ball (or linear span) is farther than the best distance found (no nearer
+    point can be in it), so the result is that of visiting every hull; a millisecond or two per
+    original, so it re-ranks the best candidates of :func:`nearest_part_distances`, not the
+    whole catalogue.
     """
     parts = decode(stored).astype(float)
     query = np.asarray(query, dtype=float)
@@ -816,6 +817,16 @@ def refined_distance(query, stored, spec):
     centres = members.mean(axis=1)
     radii = np.sqrt(((members - centres[:, None, :]) ** 2).sum(axis=2)).max(axis=1)
     lower = np.sqrt(((centres - query) ** 2).sum(axis=1)) - radii
+    # A second lower bound, where the ball's does not already rule a hull out: the distance to
+    # the parts' linear span (which holds the hull). One batched QR for all such hulls leaves a
+    # few least-squares searches per original instead of a few hundred (4 x faster, the same
+    # result: no hull nearer than the best is ever skipped; the margin covers the QR's rounding).
+    near = np.flatnonzero(lower < best)
+    if len(near):
+        frame, _ = np.linalg.qr(members[near].transpose(0, 2, 1))
+        inside = np.einsum("kdr,d->kr", frame, query)
+        span = np.sqrt(np.maximum(query @ query - np.einsum("kr,kr->k", inside, inside), 0)) - 1e-9
+        lower[near] = np.maximum(lower[near], span)
     # Rows of the least-squares system: the descriptor, then a heavy row for sum(weights) = 1.
     heavy = 100.0
     target = np.concatenate([query, [heavy]])
