@@ -42,6 +42,21 @@ def test_big_triangles_are_split_so_a_coarse_copy_weighs_the_same_surface():
         assert weights @ points == pytest.approx([0.5, 0.5, 0.0], abs=1e-9)
 
 
+def test_voxels_are_ranked_as_sorting_would_whether_counted_or_sorted():
+    rng = np.random.default_rng(4)
+    for bound in (50, 10**9):  # a small grid is counted, a huge one sorted
+        keys = rng.integers(0, bound, 5000)
+        expected = np.unique(keys, return_inverse=True)[1]
+        assert np.array_equal(sg._dense_ranks(keys, bound), expected)
+
+
+def test_a_mesh_with_degenerate_triangles_weighs_only_its_surface(blob):
+    vertices, faces = blob
+    padded = np.concatenate([faces, [[0, 0, 1], [2, 2, 2], [3, 4, 3]]])  # no area: ignored
+    for got, expected in zip(sg.surface_points(vertices, padded, 2000), sg.surface_points(vertices, faces, 2000)):
+        assert np.array_equal(got, expected)
+
+
 def test_a_mesh_without_area_is_refused():
     with pytest.raises(ParameterError, match="no triangle of positive area"):
         sg.surface_points(np.zeros((3, 3)), np.array([[0, 1, 2]]))
@@ -115,6 +130,21 @@ def test_the_refined_distance_is_never_worse_than_the_nearest_part_and_finds_a_c
     nearest = float(sg.nearest_part_distances(query, stored[None])[0])
     refined = sg.refined_distance(query, stored, SPEC)
     assert refined <= nearest + 1e-6 and refined < 0.9 * nearest
+
+
+def test_the_refined_distance_is_that_of_searching_every_hull(blob):
+    from scipy.optimize import nnls
+
+    vertices, faces = blob
+    stored = sg.encode(sg.describe(vertices, faces, SPEC))
+    parts = sg.decode(stored).astype(float)
+    for seed, attack in enumerate(["crop:ratio=0.28,normal=0.3,-0.8,0.52", "noise:amplitude=0.003", "smooth:iterations=10"]):
+        query = sg.describe_suspect(*attacks.apply(attack, vertices, faces, seed=seed), SPEC)
+        every = [np.sqrt(((parts - query) ** 2).sum(axis=1)).min()]
+        for rows in sg._neighbourhoods(SPEC):  # the same least squares, on every hull
+            weights, _ = nnls(np.vstack([parts[rows].T, np.full(len(rows), 100.0)]), np.append(query, 100.0))
+            every.append(np.linalg.norm(parts[rows].T @ weights - query))
+        assert sg.refined_distance(query, stored, SPEC) == pytest.approx(min(every), abs=1e-12)
 
 
 def test_the_alternatives_are_registered_distributions_and_unknown_ones_are_refused(blob):
