@@ -424,7 +424,7 @@ def _sh_energies(offsets, weights, labels, count, spec):
                     np.multiply(x, block[row - 1], out=scratch)
                     np.subtract(scratch, b * block[row - 2], out=scratch)
                     np.multiply(a, scratch, out=block[row])
-        sums = summing @ block.T
+        sums = np.stack([summing @ row for row in block], axis=1)  # a row at a time: block.T would be copied
         energy[:, m:] += weight * (sums[:, :k] ** 2 + sums[:, k:] ** 2)
     out = np.sqrt(energy).reshape(count, shells * degrees)
     return out / np.maximum(out.sum(axis=1, keepdims=True), 1e-300)
