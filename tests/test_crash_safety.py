@@ -183,6 +183,38 @@ def test_a_dying_worker_loses_only_its_own_file(work, tmp_path):
     assert assert_consistent(tmp_path / "out", ("a.obj", "b.obj", "c.obj")) == ["a.obj", "c.obj"]
 
 
+class _DiesWhenSent:
+    """A result whose worker dies while sending it back: after the job's marker is gone."""
+
+    def __reduce__(self):
+        os._exit(1)
+
+
+def _embed_then_die_once(job, key):
+    """Embeds for real; the first time, the worker then dies before its result reaches the pool."""
+    from meshmark import batch
+
+    result = batch.embed_file(job, key)
+    flag = job.output.with_suffix(".died")
+    if flag.exists():
+        return result
+    flag.touch()
+    return _DiesWhenSent()
+
+
+def test_a_job_that_finished_just_before_the_pool_broke_keeps_its_output(tmp_path):
+    """Regression (the flaky dying-worker test): a job whose result was lost with a broken pool,
+    after it had published its output, was run again plainly and failed as "exists"."""
+    from meshmark import batch
+
+    io.write_mesh(tmp_path / "a.obj", *demo_mesh(subdivisions=3, seed=1))
+    [job] = batch.plan_embedding([tmp_path / "a.obj"], tmp_path / "out", bits=16)
+    with batch.make_executor("processes", workers=1) as executor:
+        [(index, result)] = list(executor.run(_embed_then_die_once, [job], "a key"))
+    assert index == 0 and not isinstance(result, batch.Failure), result
+    assert result["resumed"] is True and assert_consistent(tmp_path / "out", ("a.obj",)) == ["a.obj"]
+
+
 def test_two_writers_racing_for_one_output_without_force_one_wins(work, tmp_path):
     """Regression: both exited 0 in 8 of 10 races; the loser's copy replaced the winner's."""
     command = [sys.executable, "-c", "import sys; from meshmark.cli import main; sys.argv[0] = 'meshmark'; main()"]

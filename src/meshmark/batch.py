@@ -819,10 +819,14 @@ class ProcessExecutor(Executor):
         if not jobs:
             return
         with tempfile.TemporaryDirectory(prefix="meshmark-jobs-") as markers:
-            waiting = list(range(len(jobs)))
+            waiting, again = list(range(len(jobs))), False
             while waiting:
                 self._start(len(waiting))
-                futures = {self._pool.submit(_tracked, function, jobs[i], i, markers, *shared): i for i in waiting}
+                # After a break, the jobs without a marker are run again as retries too: one that
+                # finished just before the break (its marker gone, its result lost with the pool)
+                # has published its output, which a plain re-run would refuse as existing.
+                futures = {self._pool.submit(_tracked, function, _retried(jobs[i]) if again else jobs[i], i, markers,
+                                             *shared): i for i in waiting}
                 waiting, running = [], []
                 try:
                     for future in as_completed(futures):
@@ -838,7 +842,7 @@ class ProcessExecutor(Executor):
                         future.cancel()
                 if running or waiting:
                     self._pool.shutdown(wait=True, cancel_futures=True)
-                    self._pool = None
+                    self._pool, again = None, True
                 for index in sorted(running):
                     yield index, self._alone(function, _retried(jobs[index]), index, markers, shared)
 
