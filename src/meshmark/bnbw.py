@@ -318,13 +318,39 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     fine_starts, coarse_starts = _starts(n_fine), _starts(n_coarse)
     # Sequence s's knots follow the order + n knots of each sequence before it.
     coarse_base = coarse_starts + order * np.arange(len(n_coarse))
-    ends = np.cumsum(n_fine)
     entries = np.empty((order, n))
     first = np.empty(n, dtype=np.int64)
-    for b0 in range(0, n, BLOCK):
-        b1 = min(b0 + BLOCK, n)
-        rows = np.arange(b0, b1)
-        sequence = np.searchsorted(ends, rows, side="right") if len(ends) > 1 else np.zeros(b1 - b0, np.int64)
+    # Away from its ends, a sequence's rows come in pairs (local rows order - 1 + 2s and
+    # order + 2s) on the same coarse interval mu = degree + s: the pair's coarse knots are
+    # contiguous slices, shared by both rows through broadcasting, with no gathers. Long
+    # sequences take that path; the rest of the rows are gathered.
+    pairs = np.minimum(n_coarse - order, (n_fine - 1 - order) // 2) + 1
+    paired = pairs >= max(BLOCK // 2, 1)
+    rest = np.ones(n, dtype=bool)
+    for s in np.flatnonzero(paired):
+        row0 = int(fine_starts[s]) + degree
+        count = int(pairs[s])
+        rest[row0:row0 + 2 * count] = False
+        for p0 in range(0, count, max(BLOCK // 2, 1)):
+            p1 = min(p0 + max(BLOCK // 2, 1), count)
+            # nearby[j] = coarse[mu + j - degree + 1] for the pairs p0 .. p1: slices (views),
+            # and their differences, computed once for both rows of a pair.
+            c0 = int(coarse_base[s]) + 1 + p0
+            nearby = [coarse[c0 + j:c0 + j + p1 - p0] for j in range(2 * degree)]
+            spans = _spans(nearby, degree)
+            for e in range(2):  # the first, then the second row of each pair
+                f0 = row0 + order * int(s) + 2 * p0 + e
+                x = [fine[f0 + r:f0 + r + 2 * (p1 - p0):2] for r in range(order)]
+                alpha = _oslo(nearby, spans, x, degree, np.ones(p1 - p0))
+                r0, r1 = row0 + 2 * p0 + e, row0 + 2 * p1
+                for c in range(order):
+                    entries[c, r0:r1:2] = alpha[c]
+                first[r0:r1:2] = np.arange(p0, p1) + coarse_starts[s]
+    ends = np.cumsum(n_fine)
+    rest = np.flatnonzero(rest)
+    for b0 in range(0, len(rest), BLOCK):
+        rows = rest[b0:b0 + BLOCK]
+        sequence = np.searchsorted(ends, rows, side="right") if len(ends) > 1 else np.zeros(len(rows), np.int64)
         local = rows - fine_starts[sequence]
         # mu[i]: the coarse knot interval holding fine[i]. Coarsening keeps the odd-numbered
         # interior knots, so it is known in closed form (no search).
@@ -333,21 +359,33 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         fine_knot = rows + order * sequence
         # Coarse knots around each row's interval, gathered once: nearby[j] = coarse[mu + j - degree + 1].
         nearby = [coarse[coarse_knot + j] for j in range(1 - degree, degree + 1)]
-        alpha = [np.ones(b1 - b0)]
-        for r in range(1, degree + 1):
-            x = fine[b0 + r:b1 + r] if len(ends) == 1 else fine[fine_knot + r]
-            grown = [None] * (r + 1)
-            for position, rho in enumerate(range(1 - r, 1)):
-                left = nearby[rho + degree - 1]
-                weight = (x - left) / (nearby[rho + r + degree - 1] - left)
-                share = alpha[position] * weight
-                grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
-                grown[position + 1] = share
-            alpha = grown
+        x = [None] + [fine[fine_knot + r] for r in range(1, order)]
+        alpha = _oslo(nearby, _spans(nearby, degree), x, degree, np.ones(len(rows)))
         for c in range(order):
-            entries[c, b0:b1] = alpha[c]
-        first[b0:b1] = mu - degree + coarse_starts[sequence]
+            entries[c, rows] = alpha[c]
+        first[rows] = mu - degree + coarse_starts[sequence]
     return entries, first
+
+
+def _spans(nearby, degree):
+    """Coarse knot spans of the Oslo recurrence: ``spans[r][position]`` divides its weights."""
+    return [None] + [[nearby[rho + r + degree - 1] - nearby[rho + degree - 1] for rho in range(1 - r, 1)]
+                     for r in range(1, degree + 1)]
+
+
+def _oslo(nearby, spans, x, degree, one):
+    """The Oslo recurrence of :func:`_knot_insertion_rows`: the ``degree + 1`` discrete
+    B-splines of rows whose coarse knots are ``nearby`` and whose fine knots are ``x[1:]``."""
+    alpha = [one]
+    for r in range(1, degree + 1):
+        grown = [None] * (r + 1)
+        for position, rho in enumerate(range(1 - r, 1)):
+            weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
+            share = alpha[position] * weight
+            grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
+            grown[position + 1] = share
+        alpha = grown
+    return alpha
 
 
 def _detail_columns(p_entries, p_first, window, typical_window, order):
