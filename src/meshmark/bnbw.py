@@ -217,7 +217,7 @@ class _Level:
 
     @cached_property
     def p_cholesky(self):
-        gram = _banded_gram_p(self.p_entries, self.p_first, self.n_coarse, self.order)
+        gram = _banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order)
         return scipy.linalg.cholesky_banded(gram, lower=True, check_finite=False)
 
     @cached_property
@@ -257,17 +257,20 @@ class _Level:
             out[b0:b1] = block
         return out
 
+    @cached_property
+    def column_terms(self):
+        return _column_terms(self.p_entries, self.p_first, self.n_coarse, self.order)
+
     def p_transpose_times(self, fine):
         # Coarse column p_first + c collects entry c of each row: a weighted histogram.
         out = np.zeros(self.n_coarse)
         entries, first = self.p_entries, self.p_first
-        for j0, j1, rows in _column_blocks(first, self.n_coarse, self.order):
-            for c, (r0, r1) in enumerate(rows):
-                if _in_pairs(first, r0, r1, j0 - c, j1 - j0):
-                    out[j0:j1] += entries[c, r0:r1:2] * fine[r0:r1:2] + entries[c, r0 + 1:r1:2] * fine[r0 + 1:r1:2]
-                else:
-                    out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
-                                              minlength=j1 - j0)
+        for j0, j1, c, r0, r1, pairs in self.column_terms:
+            if pairs:
+                out[j0:j1] += entries[c, r0:r1:2] * fine[r0:r1:2] + entries[c, r0 + 1:r1:2] * fine[r0 + 1:r1:2]
+            else:
+                out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
+                                          minlength=j1 - j0)
         return out
 
     def _rows(self, a):
@@ -485,23 +488,29 @@ def _null_vectors(p_entries, p_first, window, typical, order, out):
         np.divide(null[a], root, out=out[a])
 
 
-def _banded_gram_p(p_entries, p_first, n_coarse, order):
+def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
     """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
     k = order
     bands = np.zeros((k, n_coarse))
-    for j0, j1, rows in _column_blocks(p_first, n_coarse, k):
-        for c, (r0, r1) in enumerate(rows):
-            pairs = _in_pairs(p_first, r0, r1, j0 - c, j1 - j0)
-            for d in range(k - c):
-                if pairs:  # each column's two rows, summed in row order as a histogram would
-                    bands[d, j0:j1] += (p_entries[c, r0:r1:2] * p_entries[c + d, r0:r1:2]
-                                        + p_entries[c, r0 + 1:r1:2] * p_entries[c + d, r0 + 1:r1:2])
-                else:
-                    bands[d, j0:j1] += np.bincount(
-                        p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
-                        minlength=j1 - j0,
-                    )
+    for j0, j1, c, r0, r1, pairs in column_terms:
+        for d in range(k - c):
+            if pairs:  # each column's two rows, summed in row order as a histogram would
+                bands[d, j0:j1] += (p_entries[c, r0:r1:2] * p_entries[c + d, r0:r1:2]
+                                    + p_entries[c, r0 + 1:r1:2] * p_entries[c + d, r0 + 1:r1:2])
+            else:
+                bands[d, j0:j1] += np.bincount(
+                    p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
+                    minlength=j1 - j0,
+                )
     return bands
+
+
+def _column_terms(p_entries, p_first, n_coarse, order):
+    """What the coarse columns of P collect, ``BLOCK`` columns at a time: ``(j0, j1, c, r0, r1,
+    pairs)`` for the entries ``c`` of rows ``r0 .. r1`` landing in columns ``j0 .. j1``, and
+    whether these are two rows per column (:func:`_in_pairs`). Worked out once per level."""
+    return [(j0, j1, c, r0, r1, _in_pairs(p_first, r0, r1, j0 - c, j1 - j0))
+            for j0, j1, rows in _column_blocks(p_first, n_coarse, order) for c, (r0, r1) in enumerate(rows)]
 
 
 def _in_pairs(p_first, r0, r1, first_column, columns):
