@@ -253,7 +253,9 @@ class _Level:
             first = self.p_first[b0:b1]
             block = np.zeros(b1 - b0)
             for c in range(self.order):
-                block += self.p_entries[c, b0:b1] * coarse[first + c]
+                term = np.take(coarse[c:], first)  # coarse[first + c] without the index sum
+                term *= self.p_entries[c, b0:b1]
+                block += term
             out[b0:b1] = block
         return out
 
