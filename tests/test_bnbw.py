@@ -141,6 +141,28 @@ def test_results_do_not_depend_on_the_block_size_or_on_the_batching(order, monke
         np.testing.assert_array_equal(packed, reference[1][level])
 
 
+@pytest.mark.parametrize("order", ORDERS)
+def test_oslo_rows_in_pairs_equal_the_gathered_rows(order, monkeypatch):
+    """Long sequences' rows of P are computed in pairs from slices, others gathered row by row:
+    the two paths give the same bits (the packed sequences here take the pairs with BLOCK 64
+    and the gathers with a BLOCK larger than all of them)."""
+    rng = np.random.default_rng(10 + order)
+    parts = [np.sort(rng.lognormal(size=n)) for n in (3000, 257, 1001)]
+    parts.append(np.sort(rng.integers(0, 50, 800).astype(float)))  # ties
+    knots = [bnbw.hartley_judd(p, order) for p in parts]
+
+    def rows_of_p():
+        b = bnbw.Bases(knots, order, 2)
+        return [(s.p_entries, s.p_first) for s in b._levels]
+
+    monkeypatch.setattr(bnbw, "BLOCK", 64)
+    paired = rows_of_p()
+    monkeypatch.setattr(bnbw, "BLOCK", 1 << 20)
+    gathered = rows_of_p()
+    for got, want in zip(arrays_of(paired), arrays_of(gathered)):
+        np.testing.assert_array_equal(got, want)
+
+
 def arrays_of(nested):
     """Arrays of a nested tuple/list, in order."""
     if isinstance(nested, np.ndarray):

@@ -326,18 +326,20 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     entries = np.empty((order, n))
     first = np.empty(n, dtype=np.int64)
     # Away from its ends, a sequence's rows come in pairs (local rows order - 1 + 2s and
-    # order + 2s) on the same coarse interval mu = degree + s: the pair's coarse knots are
-    # contiguous slices, shared by both rows through broadcasting, with no gathers. Long
-    # sequences take that path; the rest of the rows are gathered.
+    # order + 2s) on the same coarse interval mu = degree + s: the pairs' coarse knots are
+    # contiguous slices (no gathers) and their spans serve both rows. Sequences of at least
+    # half a block of pairs take that path; the rest of the rows are gathered. Both paths do
+    # the same operations on the same numbers, so P does not depend on the path.
+    half = max(BLOCK // 2, 1)
     pairs = np.minimum(n_coarse - order, (n_fine - 1 - order) // 2) + 1
-    paired = pairs >= max(BLOCK // 2, 1)
+    paired = pairs >= half
     rest = np.ones(n, dtype=bool)
     for s in np.flatnonzero(paired):
         row0 = int(fine_starts[s]) + degree
         count = int(pairs[s])
         rest[row0:row0 + 2 * count] = False
-        for p0 in range(0, count, max(BLOCK // 2, 1)):
-            p1 = min(p0 + max(BLOCK // 2, 1), count)
+        for p0 in range(0, count, half):
+            p1 = min(p0 + half, count)
             # nearby[j] = coarse[mu + j - degree + 1] for the pairs p0 .. p1: slices (views),
             # and their differences, computed once for both rows of a pair.
             c0 = int(coarse_base[s]) + 1 + p0
