@@ -217,7 +217,7 @@ class _Level:
 
     @cached_property
     def p_cholesky(self):
-        gram = _banded_gram_p(self.p_entries, self.p_first, self.n_coarse, self.order)
+        gram = _banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order)
         return scipy.linalg.cholesky_banded(gram, lower=True, check_finite=False)
 
     @cached_property
@@ -253,21 +253,26 @@ class _Level:
             first = self.p_first[b0:b1]
             block = np.zeros(b1 - b0)
             for c in range(self.order):
-                block += self.p_entries[c, b0:b1] * coarse[first + c]
+                term = np.take(coarse[c:], first)  # coarse[first + c] without the index sum
+                term *= self.p_entries[c, b0:b1]
+                block += term
             out[b0:b1] = block
         return out
+
+    @cached_property
+    def column_terms(self):
+        return _column_terms(self.p_entries, self.p_first, self.n_coarse, self.order)
 
     def p_transpose_times(self, fine):
         # Coarse column p_first + c collects entry c of each row: a weighted histogram.
         out = np.zeros(self.n_coarse)
         entries, first = self.p_entries, self.p_first
-        for j0, j1, rows in _column_blocks(first, self.n_coarse, self.order):
-            for c, (r0, r1) in enumerate(rows):
-                if _in_pairs(first, r0, r1, j0 - c, j1 - j0):
-                    out[j0:j1] += entries[c, r0:r1:2] * fine[r0:r1:2] + entries[c, r0 + 1:r1:2] * fine[r0 + 1:r1:2]
-                else:
-                    out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
-                                              minlength=j1 - j0)
+        for j0, j1, c, r0, r1, pairs in self.column_terms:
+            if pairs:
+                out[j0:j1] += entries[c, r0:r1:2] * fine[r0:r1:2] + entries[c, r0 + 1:r1:2] * fine[r0 + 1:r1:2]
+            else:
+                out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
+                                          minlength=j1 - j0)
         return out
 
     def _rows(self, a):
@@ -318,13 +323,41 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     fine_starts, coarse_starts = _starts(n_fine), _starts(n_coarse)
     # Sequence s's knots follow the order + n knots of each sequence before it.
     coarse_base = coarse_starts + order * np.arange(len(n_coarse))
-    ends = np.cumsum(n_fine)
     entries = np.empty((order, n))
     first = np.empty(n, dtype=np.int64)
-    for b0 in range(0, n, BLOCK):
-        b1 = min(b0 + BLOCK, n)
-        rows = np.arange(b0, b1)
-        sequence = np.searchsorted(ends, rows, side="right") if len(ends) > 1 else np.zeros(b1 - b0, np.int64)
+    # Away from its ends, a sequence's rows come in pairs (local rows order - 1 + 2s and
+    # order + 2s) on the same coarse interval mu = degree + s: the pairs' coarse knots are
+    # contiguous slices (no gathers) and their spans serve both rows. Sequences of at least
+    # half a block of pairs take that path; the rest of the rows are gathered. Both paths do
+    # the same operations on the same numbers, so P does not depend on the path.
+    half = max(BLOCK // 2, 1)
+    pairs = np.minimum(n_coarse - order, (n_fine - 1 - order) // 2) + 1
+    paired = pairs >= half
+    rest = np.ones(n, dtype=bool)
+    for s in np.flatnonzero(paired):
+        row0 = int(fine_starts[s]) + degree
+        count = int(pairs[s])
+        rest[row0:row0 + 2 * count] = False
+        for p0 in range(0, count, half):
+            p1 = min(p0 + half, count)
+            # nearby[j] = coarse[mu + j - degree + 1] for the pairs p0 .. p1: slices (views),
+            # and their differences, computed once for both rows of a pair.
+            c0 = int(coarse_base[s]) + 1 + p0
+            nearby = [coarse[c0 + j:c0 + j + p1 - p0] for j in range(2 * degree)]
+            spans = _spans(nearby, degree)
+            for e in range(2):  # the first, then the second row of each pair
+                f0 = row0 + order * int(s) + 2 * p0 + e
+                x = [fine[f0 + r:f0 + r + 2 * (p1 - p0):2] for r in range(order)]
+                alpha = _oslo(nearby, spans, x, degree, np.ones(p1 - p0))
+                r0, r1 = row0 + 2 * p0 + e, row0 + 2 * p1
+                for c in range(order):
+                    entries[c, r0:r1:2] = alpha[c]
+                first[r0:r1:2] = np.arange(p0, p1) + coarse_starts[s]
+    ends = np.cumsum(n_fine)
+    rest = np.flatnonzero(rest)
+    for b0 in range(0, len(rest), BLOCK):
+        rows = rest[b0:b0 + BLOCK]
+        sequence = np.searchsorted(ends, rows, side="right") if len(ends) > 1 else np.zeros(len(rows), np.int64)
         local = rows - fine_starts[sequence]
         # mu[i]: the coarse knot interval holding fine[i]. Coarsening keeps the odd-numbered
         # interior knots, so it is known in closed form (no search).
@@ -333,21 +366,33 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         fine_knot = rows + order * sequence
         # Coarse knots around each row's interval, gathered once: nearby[j] = coarse[mu + j - degree + 1].
         nearby = [coarse[coarse_knot + j] for j in range(1 - degree, degree + 1)]
-        alpha = [np.ones(b1 - b0)]
-        for r in range(1, degree + 1):
-            x = fine[b0 + r:b1 + r] if len(ends) == 1 else fine[fine_knot + r]
-            grown = [None] * (r + 1)
-            for position, rho in enumerate(range(1 - r, 1)):
-                left = nearby[rho + degree - 1]
-                weight = (x - left) / (nearby[rho + r + degree - 1] - left)
-                share = alpha[position] * weight
-                grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
-                grown[position + 1] = share
-            alpha = grown
+        x = [None] + [fine[fine_knot + r] for r in range(1, order)]
+        alpha = _oslo(nearby, _spans(nearby, degree), x, degree, np.ones(len(rows)))
         for c in range(order):
-            entries[c, b0:b1] = alpha[c]
-        first[b0:b1] = mu - degree + coarse_starts[sequence]
+            entries[c, rows] = alpha[c]
+        first[rows] = mu - degree + coarse_starts[sequence]
     return entries, first
+
+
+def _spans(nearby, degree):
+    """Coarse knot spans of the Oslo recurrence: ``spans[r][position]`` divides its weights."""
+    return [None] + [[nearby[rho + r + degree - 1] - nearby[rho + degree - 1] for rho in range(1 - r, 1)]
+                     for r in range(1, degree + 1)]
+
+
+def _oslo(nearby, spans, x, degree, one):
+    """The Oslo recurrence of :func:`_knot_insertion_rows`: the ``degree + 1`` discrete
+    B-splines of rows whose coarse knots are ``nearby`` and whose fine knots are ``x[1:]``."""
+    alpha = [one]
+    for r in range(1, degree + 1):
+        grown = [None] * (r + 1)
+        for position, rho in enumerate(range(1 - r, 1)):
+            weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
+            share = alpha[position] * weight
+            grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
+            grown[position + 1] = share
+        alpha = grown
+    return alpha
 
 
 def _detail_columns(p_entries, p_first, window, typical_window, order):
@@ -447,23 +492,29 @@ def _null_vectors(p_entries, p_first, window, typical, order, out):
         np.divide(null[a], root, out=out[a])
 
 
-def _banded_gram_p(p_entries, p_first, n_coarse, order):
+def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
     """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
     k = order
     bands = np.zeros((k, n_coarse))
-    for j0, j1, rows in _column_blocks(p_first, n_coarse, k):
-        for c, (r0, r1) in enumerate(rows):
-            pairs = _in_pairs(p_first, r0, r1, j0 - c, j1 - j0)
-            for d in range(k - c):
-                if pairs:  # each column's two rows, summed in row order as a histogram would
-                    bands[d, j0:j1] += (p_entries[c, r0:r1:2] * p_entries[c + d, r0:r1:2]
-                                        + p_entries[c, r0 + 1:r1:2] * p_entries[c + d, r0 + 1:r1:2])
-                else:
-                    bands[d, j0:j1] += np.bincount(
-                        p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
-                        minlength=j1 - j0,
-                    )
+    for j0, j1, c, r0, r1, pairs in column_terms:
+        for d in range(k - c):
+            if pairs:  # each column's two rows, summed in row order as a histogram would
+                bands[d, j0:j1] += (p_entries[c, r0:r1:2] * p_entries[c + d, r0:r1:2]
+                                    + p_entries[c, r0 + 1:r1:2] * p_entries[c + d, r0 + 1:r1:2])
+            else:
+                bands[d, j0:j1] += np.bincount(
+                    p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
+                    minlength=j1 - j0,
+                )
     return bands
+
+
+def _column_terms(p_entries, p_first, n_coarse, order):
+    """What the coarse columns of P collect, ``BLOCK`` columns at a time: ``(j0, j1, c, r0, r1,
+    pairs)`` for the entries ``c`` of rows ``r0 .. r1`` landing in columns ``j0 .. j1``, and
+    whether these are two rows per column (:func:`_in_pairs`). Worked out once per level."""
+    return [(j0, j1, c, r0, r1, _in_pairs(p_first, r0, r1, j0 - c, j1 - j0))
+            for j0, j1, rows in _column_blocks(p_first, n_coarse, order) for c, (r0, r1) in enumerate(rows)]
 
 
 def _in_pairs(p_first, r0, r1, first_column, columns):
