@@ -206,6 +206,19 @@ def test_a_copy_without_a_cut_is_queried_by_its_whole_surface_alone(blob):
     assert np.isinf(sg.nearest_cut_distances(query.cuts, sg.encode(sg.describe(*blob, SPEC))[None])).all()
 
 
+def test_a_cut_whose_rim_has_more_vertices_than_the_plane_fit_uses_is_found():
+    # An open tube, 25,000 vertices around each rim: the plane is fitted to a stride of them.
+    count = 25_000
+    angle = 2 * np.pi * np.arange(count) / count
+    ring = np.stack([np.cos(angle), np.sin(angle), np.zeros(count)], axis=1)
+    vertices = np.concatenate([ring, ring + [0, 0, 1.5]])
+    i, j = np.arange(count), (np.arange(count) + 1) % count
+    faces = np.concatenate([np.stack([i, j, i + count], axis=1), np.stack([j, j + count, i + count], axis=1)])
+    planes = sg.cut_planes(vertices, faces)
+    assert len(planes) == 2 and all(len(rim) == count for _, rim in planes)
+    assert sorted(round(float(normal[2]), 9) for normal, _ in planes) == [-1.0, 1.0]
+
+
 def test_a_cut_through_a_hole_of_the_original_is_still_found(blob):
     vertices, faces = blob
     normal = np.array([0.0, 0.6, 0.8])

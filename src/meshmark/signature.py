@@ -118,6 +118,7 @@ CUT_SHORTLIST = 200
 _CUT_MIN_VERTICES = 12
 _CUT_MIN_SPAN = 0.05
 _CUT_FLATNESS = 0.05
+_CUT_FIT_VERTICES = 20_000
 _CUT_SAME_PLANE = np.cos(np.radians(5.0))  # loops whose planes are this parallel (and 1 % apart) are one cut
 #: Cuts whose pieces a query describes (the widest first): 49 pieces each.
 CUT_PLANES = 1
@@ -579,14 +580,18 @@ def _flat_part(rim, diagonal):
     fitted again to the nearest 70 % until it is flat), else None."""
     if len(rim) < _CUT_MIN_VERTICES:
         return None
-    kept = rim
+    # The plane of a loop of more than _CUT_FIT_VERTICES is fitted to an even stride of them: a
+    # cracked copy (a triangle soup subdivided) is one boundary of 10^5 vertices, whose four
+    # SVDs cost more than the rest of the query.
+    stride = -(-len(rim) // _CUT_FIT_VERTICES)
+    kept = rim[::stride]
     for _ in range(4):
         middle = kept.mean(axis=0)
         _, spread, axes = np.linalg.svd(kept - middle, full_matrices=False)
         distance = np.abs((rim - middle) @ axes[2])
         if spread[2] <= _CUT_FLATNESS * spread[:2].mean():
             break
-        kept = rim[distance <= np.quantile(distance, 0.7)]
+        kept = rim[distance <= np.quantile(distance, 0.7)][::stride]
     else:
         return None
     in_plane = spread[:2].mean() / np.sqrt(len(kept))
