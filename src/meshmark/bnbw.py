@@ -38,6 +38,7 @@ True
 """
 from __future__ import annotations
 
+import bisect
 import weakref
 from functools import cached_property
 
@@ -194,7 +195,7 @@ class _Level:
         self.order = order
         self.n_fine = int(n_fine.sum())
         self.n_coarse = int(n_coarse.sum())
-        self.p_entries, self.p_first = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order)
+        self.p_entries, self.p_first, self.p_runs = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order)
         # P[i, p_first[i] + c] = p_entries[c, i]; column j of Q covers fine rows
         # window[j] .. window[j] + order: Q[window[j] + a, j] = q_entries[a, j].
         n_detail = n_fine - n_coarse
@@ -248,8 +249,17 @@ class _Level:
 
     def p_times(self, coarse):
         out = np.empty(self.n_fine)
-        for b0 in range(0, self.n_fine, BLOCK):
-            b1 = min(b0 + BLOCK, self.n_fine)
+        done = 0
+        for row0, row1, nonzero in self.p_runs:
+            self._p_times_gathered(coarse, done, row0, out)
+            self._p_times_paired(coarse, row0, row1, nonzero, out)
+            done = row1
+        self._p_times_gathered(coarse, done, self.n_fine, out)
+        return out
+
+    def _p_times_gathered(self, coarse, row0, row1, out):
+        for b0 in range(row0, row1, BLOCK):
+            b1 = min(b0 + BLOCK, row1)
             first = self.p_first[b0:b1]
             block = np.zeros(b1 - b0)
             for c in range(self.order):
@@ -257,19 +267,39 @@ class _Level:
                 term *= self.p_entries[c, b0:b1]
                 block += term
             out[b0:b1] = block
-        return out
+
+    def _p_times_paired(self, coarse, row0, row1, nonzero, out):
+        # Rows in pairs (a run of the Oslo pairs): each parity's coarse terms are slices, and
+        # the terms known to be exactly zero are left out. Otherwise as gathered: the same
+        # products added in the same order, and a sum that starts at +0 never holds -0, so
+        # adding +-0 would change no bit.
+        f0 = int(self.p_first[row0])
+        count = (row1 - row0) // 2
+        half = max(BLOCK // 2, 1)
+        for t0 in range(0, count, half):
+            t1 = min(t0 + half, count)
+            for e in range(2):
+                rows = slice(row0 + 2 * t0 + e, row0 + 2 * t1, 2)
+                block = np.zeros(t1 - t0)
+                for c in range(self.order):
+                    if nonzero[e, c]:
+                        term = coarse[f0 + t0 + c:f0 + t1 + c] * self.p_entries[c, rows]
+                        block += term
+                out[rows] = block
 
     @cached_property
     def column_terms(self):
-        return _column_terms(self.p_entries, self.p_first, self.n_coarse, self.order)
+        return _column_terms(self.p_entries, self.p_first, self.n_coarse, self.order, self.p_runs)
 
     def p_transpose_times(self, fine):
         # Coarse column p_first + c collects entry c of each row: a weighted histogram.
         out = np.zeros(self.n_coarse)
         entries, first = self.p_entries, self.p_first
-        for j0, j1, c, r0, r1, pairs in self.column_terms:
-            if pairs:
-                out[j0:j1] += entries[c, r0:r1:2] * fine[r0:r1:2] + entries[c, r0 + 1:r1:2] * fine[r0 + 1:r1:2]
+        for j0, j1, c, r0, r1, nonzero in self.column_terms:
+            if nonzero is not None:
+                terms = _two_rows(r0, r1, nonzero, [c], lambda rows: entries[c, rows] * fine[rows])
+                if terms is not None:
+                    out[j0:j1] += terms
             else:
                 out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
                                           minlength=j1 - j0)
@@ -316,7 +346,11 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     ``fine[i + 1 .. i + order - 1]`` (a product of ``order - 1`` small recurrence matrices),
     computed for all rows of all packed sequences at once, ``BLOCK`` rows at a time so that the
     temporaries stay in cache (every row is computed on its own, so the blocks change no bit).
-    Returns ``(entries (order, n_fine), first column (n_fine,))`` in packed numbering.
+    Returns ``(entries (order, n_fine), first column (n_fine,), runs)`` in packed numbering;
+    ``runs`` lists the rows computed in pairs as ``(row0, row1, nonzero)``: rows ``row0 + 2 t``
+    and ``row0 + 2 t + 1`` start at column ``first[row0] + t``, and ``nonzero[e, c]`` is False
+    when entry ``c`` is exactly zero in every row ``row0 + e + 2 t`` (the Oslo rows of a
+    sequence's middle have one zero pattern per parity).
     """
     degree = order - 1
     n = int(n_fine.sum())
@@ -334,10 +368,13 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     pairs = np.minimum(n_coarse - order, (n_fine - 1 - order) // 2) + 1
     paired = pairs >= half
     rest = np.ones(n, dtype=bool)
+    runs = []
     for s in np.flatnonzero(paired):
         row0 = int(fine_starts[s]) + degree
         count = int(pairs[s])
         rest[row0:row0 + 2 * count] = False
+        nonzero = np.zeros((2, order), dtype=bool)
+        runs.append((row0, row0 + 2 * count, nonzero))
         for p0 in range(0, count, half):
             p1 = min(p0 + half, count)
             # nearby[j] = coarse[mu + j - degree + 1] for the pairs p0 .. p1: slices (views),
@@ -352,6 +389,7 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
                 r0, r1 = row0 + 2 * p0 + e, row0 + 2 * p1
                 for c in range(order):
                     entries[c, r0:r1:2] = alpha[c]
+                    nonzero[e, c] |= bool(alpha[c].any())
                 first[r0:r1:2] = np.arange(p0, p1) + coarse_starts[s]
     ends = np.cumsum(n_fine)
     rest = np.flatnonzero(rest)
@@ -371,7 +409,7 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         for c in range(order):
             entries[c, rows] = alpha[c]
         first[rows] = mu - degree + coarse_starts[sequence]
-    return entries, first
+    return entries, first, runs
 
 
 def _spans(nearby, degree):
@@ -496,11 +534,13 @@ def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
     """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
     k = order
     bands = np.zeros((k, n_coarse))
-    for j0, j1, c, r0, r1, pairs in column_terms:
+    for j0, j1, c, r0, r1, nonzero in column_terms:
         for d in range(k - c):
-            if pairs:  # each column's two rows, summed in row order as a histogram would
-                bands[d, j0:j1] += (p_entries[c, r0:r1:2] * p_entries[c + d, r0:r1:2]
-                                    + p_entries[c, r0 + 1:r1:2] * p_entries[c + d, r0 + 1:r1:2])
+            if nonzero is not None:
+                terms = _two_rows(r0, r1, nonzero, [c, c + d],
+                                  lambda rows: p_entries[c, rows] * p_entries[c + d, rows])
+                if terms is not None:
+                    bands[d, j0:j1] += terms
             else:
                 bands[d, j0:j1] += np.bincount(
                     p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
@@ -509,12 +549,38 @@ def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
     return bands
 
 
-def _column_terms(p_entries, p_first, n_coarse, order):
+def _column_terms(p_entries, p_first, n_coarse, order, runs):
     """What the coarse columns of P collect, ``BLOCK`` columns at a time: ``(j0, j1, c, r0, r1,
-    pairs)`` for the entries ``c`` of rows ``r0 .. r1`` landing in columns ``j0 .. j1``, and
-    whether these are two rows per column (:func:`_in_pairs`). Worked out once per level."""
-    return [(j0, j1, c, r0, r1, _in_pairs(p_first, r0, r1, j0 - c, j1 - j0))
-            for j0, j1, rows in _column_blocks(p_first, n_coarse, order) for c, (r0, r1) in enumerate(rows)]
+    nonzero)`` for the entries ``c`` of rows ``r0 .. r1`` landing in columns ``j0 .. j1``.
+    ``nonzero`` is None unless these are two rows per column (:func:`_in_pairs`); then
+    ``nonzero[e, c']`` is False where entry ``c'`` of rows ``r0 + e, r0 + e + 2, ...`` is known
+    to be exactly zero (rows inside one of the Oslo ``runs``). Worked out once per level."""
+    starts = [run[0] for run in runs]
+    unknown = np.ones((2, order), dtype=bool)
+    terms = []
+    for j0, j1, rows in _column_blocks(p_first, n_coarse, order):
+        for c, (r0, r1) in enumerate(rows):
+            nonzero = None
+            if _in_pairs(p_first, r0, r1, j0 - c, j1 - j0):
+                nonzero = unknown
+                i = bisect.bisect_right(starts, r0) - 1
+                if i >= 0 and r1 <= runs[i][1]:
+                    row0, known = runs[i][0], runs[i][2]
+                    nonzero = known[[(r0 - row0) % 2, (r0 + 1 - row0) % 2]]
+            terms.append((j0, j1, c, r0, r1, nonzero))
+    return terms
+
+
+def _two_rows(r0, r1, nonzero, entries, product):
+    """Column terms of rows ``r0 .. r1`` in pairs: ``product(rows)`` of the first, then of the
+    second row of each column, summed in row order as a histogram would. A parity whose
+    ``entries`` are known to be exactly zero is left out (its product is +-0, and the sums
+    these terms go to start at +0, so they never hold -0 and adding +-0 changes no bit);
+    None when both are."""
+    terms = [product(slice(r0 + e, r1, 2)) for e in range(2) if nonzero[e, entries].all()]
+    if not terms:
+        return None
+    return terms[0] + terms[1] if len(terms) == 2 else terms[0]
 
 
 def _in_pairs(p_first, r0, r1, first_column, columns):
