@@ -250,7 +250,7 @@ class _Level:
     def p_times(self, coarse):
         out = np.empty(self.n_fine)
         done = 0
-        for row0, row1, nonzero in self.p_runs:
+        for row0, row1, nonzero, _ in self.p_runs:
             self._p_times_gathered(coarse, done, row0, out)
             self._p_times_paired(coarse, row0, row1, nonzero, out)
             done = row1
@@ -347,10 +347,11 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     computed for all rows of all packed sequences at once, ``BLOCK`` rows at a time so that the
     temporaries stay in cache (every row is computed on its own, so the blocks change no bit).
     Returns ``(entries (order, n_fine), first column (n_fine,), runs)`` in packed numbering;
-    ``runs`` lists the rows computed in pairs as ``(row0, row1, nonzero)``: rows ``row0 + 2 t``
-    and ``row0 + 2 t + 1`` start at column ``first[row0] + t``, and ``nonzero[e, c]`` is False
-    when entry ``c`` is exactly zero in every row ``row0 + e + 2 t`` (the Oslo rows of a
-    sequence's middle have one zero pattern per parity).
+    ``runs`` lists the rows computed in pairs as ``(row0, row1, nonzero, exact)``: rows
+    ``row0 + 2 t`` and ``row0 + 2 t + 1`` start at column ``first[row0] + t``, ``nonzero[e, c]``
+    is False when entry ``c`` is exactly zero in every row ``row0 + e + 2 t``, and ``exact``
+    whether each entry of each parity is zero in all of these rows or in none (the Oslo rows of
+    a sequence's middle have one zero pattern per parity).
     """
     degree = order - 1
     n = int(n_fine.sum())
@@ -374,7 +375,7 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         count = int(pairs[s])
         rest[row0:row0 + 2 * count] = False
         nonzero = np.zeros((2, order), dtype=bool)
-        runs.append((row0, row0 + 2 * count, nonzero))
+        mixed = np.zeros((2, order), dtype=bool)
         for p0 in range(0, count, half):
             p1 = min(p0 + half, count)
             # nearby[j] = coarse[mu + j - degree + 1] for the pairs p0 .. p1: slices (views),
@@ -389,8 +390,11 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
                 r0, r1 = row0 + 2 * p0 + e, row0 + 2 * p1
                 for c in range(order):
                     entries[c, r0:r1:2] = alpha[c]
-                    nonzero[e, c] |= bool(alpha[c].any())
+                    count_c = np.count_nonzero(alpha[c])
+                    nonzero[e, c] |= count_c > 0
+                    mixed[e, c] |= 0 < count_c < p1 - p0
                 first[r0:r1:2] = np.arange(p0, p1) + coarse_starts[s]
+        runs.append((row0, row0 + 2 * count, nonzero, not mixed.any()))
     ends = np.cumsum(n_fine)
     rest = np.flatnonzero(rest)
     for b0 in range(0, len(rest), BLOCK):
@@ -561,12 +565,14 @@ def _column_terms(p_entries, p_first, n_coarse, order, runs):
     for j0, j1, rows in _column_blocks(p_first, n_coarse, order):
         for c, (r0, r1) in enumerate(rows):
             nonzero = None
-            if _in_pairs(p_first, r0, r1, j0 - c, j1 - j0):
+            i = bisect.bisect_right(starts, r0) - 1
+            if i >= 0 and r1 <= runs[i][1]:
+                # Inside a run the rows are in pairs by construction: no need to scan them.
+                row0, known = runs[i][0], runs[i][2]
+                if (r0 - row0) % 2 == 0 and r1 - r0 == 2 * (j1 - j0) > 0 and p_first[r0] == j0 - c:
+                    nonzero = known
+            elif _in_pairs(p_first, r0, r1, j0 - c, j1 - j0):
                 nonzero = unknown
-                i = bisect.bisect_right(starts, r0) - 1
-                if i >= 0 and r1 <= runs[i][1]:
-                    row0, known = runs[i][0], runs[i][2]
-                    nonzero = known[[(r0 - row0) % 2, (r0 + 1 - row0) % 2]]
             terms.append((j0, j1, c, r0, r1, nonzero))
     return terms
 
