@@ -214,7 +214,7 @@ class _Level:
 
     @cached_property
     def q_entries(self):
-        return _detail_columns(self.p_entries, self.p_first, self.window, self.typical, self.order)
+        return _detail_columns(self.p_entries, self.p_first, self.window, self.typical, self.order, self.p_runs)
 
     @cached_property
     def p_cholesky(self):
@@ -250,7 +250,7 @@ class _Level:
     def p_times(self, coarse):
         out = np.empty(self.n_fine)
         done = 0
-        for row0, row1, nonzero, _ in self.p_runs:
+        for row0, row1, nonzero, _, _ in self.p_runs:
             self._p_times_gathered(coarse, done, row0, out)
             self._p_times_paired(coarse, row0, row1, nonzero, out)
             done = row1
@@ -347,11 +347,12 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     computed for all rows of all packed sequences at once, ``BLOCK`` rows at a time so that the
     temporaries stay in cache (every row is computed on its own, so the blocks change no bit).
     Returns ``(entries (order, n_fine), first column (n_fine,), runs)`` in packed numbering;
-    ``runs`` lists the rows computed in pairs as ``(row0, row1, nonzero, exact)``: rows
-    ``row0 + 2 t`` and ``row0 + 2 t + 1`` start at column ``first[row0] + t``, ``nonzero[e, c]``
-    is False when entry ``c`` is exactly zero in every row ``row0 + e + 2 t``, and ``exact``
-    whether each entry of each parity is zero in all of these rows or in none (the Oslo rows of
-    a sequence's middle have one zero pattern per parity).
+    ``runs`` lists the rows computed in pairs as ``(row0, row1, nonzero, body_end, body)``: rows
+    ``row0 + 2 t`` and ``row0 + 2 t + 1`` start at column ``first[row0] + t``, and
+    ``nonzero[e, c]`` is False when entry ``c`` is exactly zero in every row ``row0 + e + 2 t``.
+    Away from the clamped end, rows ``row0 .. body_end`` have one exact zero pattern per parity:
+    entry ``c`` of the rows of parity ``e`` is zero in all of them (``body[e, c]`` False) or in
+    none (``body_end`` is ``row0`` if not).
     """
     degree = order - 1
     n = int(n_fine.sum())
@@ -375,7 +376,8 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         count = int(pairs[s])
         rest[row0:row0 + 2 * count] = False
         nonzero = np.zeros((2, order), dtype=bool)
-        mixed = np.zeros((2, order), dtype=bool)
+        body, mixed = np.zeros((2, order), dtype=bool), np.zeros((2, order), dtype=bool)
+        body_pairs = max(count - order, 0)  # the last pairs feel the clamped end knots
         for p0 in range(0, count, half):
             p1 = min(p0 + half, count)
             # nearby[j] = coarse[mu + j - degree + 1] for the pairs p0 .. p1: slices (views),
@@ -390,11 +392,14 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
                 r0, r1 = row0 + 2 * p0 + e, row0 + 2 * p1
                 for c in range(order):
                     entries[c, r0:r1:2] = alpha[c]
-                    count_c = np.count_nonzero(alpha[c])
-                    nonzero[e, c] |= count_c > 0
-                    mixed[e, c] |= 0 < count_c < p1 - p0
+                    nonzero[e, c] |= bool(alpha[c].any())
+                    inside = max(min(p1, body_pairs) - p0, 0)
+                    count_c = np.count_nonzero(alpha[c][:inside])
+                    body[e, c] |= count_c > 0
+                    mixed[e, c] |= 0 < count_c < inside
                 first[r0:r1:2] = np.arange(p0, p1) + coarse_starts[s]
-        runs.append((row0, row0 + 2 * count, nonzero, not mixed.any()))
+        body_end = row0 + 2 * body_pairs if not mixed.any() else row0
+        runs.append((row0, row0 + 2 * count, nonzero, body_end, body))
     ends = np.cumsum(n_fine)
     rest = np.flatnonzero(rest)
     for b0 in range(0, len(rest), BLOCK):
@@ -437,7 +442,7 @@ def _oslo(nearby, spans, x, degree, one):
     return alpha
 
 
-def _detail_columns(p_entries, p_first, window, typical_window, order):
+def _detail_columns(p_entries, p_first, window, typical_window, order, runs=()):
     """Columns of Q: for each window of ``order + 1`` fine rows starting at ``window[j]``, the
     unit null vector of that window of ``P.T`` (``order`` coarse columns by ``order + 1`` rows),
     oriented with a positive last entry. Returns ``(order + 1, n_detail)``, computed ``BLOCK``
@@ -453,11 +458,11 @@ def _detail_columns(p_entries, p_first, window, typical_window, order):
     out = np.empty((k + 1, m))
     for j0 in range(0, m, BLOCK):
         j1 = min(j0 + BLOCK, m)
-        _null_vectors(p_entries, p_first, window[j0:j1], typical, k, out[:, j0:j1])
+        _null_vectors(p_entries, p_first, window[j0:j1], typical, k, out[:, j0:j1], runs)
     return out
 
 
-def _null_vectors(p_entries, p_first, window, typical, order, out):
+def _null_vectors(p_entries, p_first, window, typical, order, out, runs=()):
     """:func:`_detail_columns` of some windows, written to ``out`` (order + 1, len(window))."""
     k = order
     m = len(window)
@@ -468,6 +473,44 @@ def _null_vectors(p_entries, p_first, window, typical, order, out):
     def rows(a):
         return slice(w0 + a, w0 + a + 2 * m - 1, 2) if strided else window + a
 
+    known = _known_windows(w0, m, typical, k, runs) if strided else None
+    if known is None:
+        system, zero = _window_systems(p_entries, p_first, window, typical, k, rows, strided)
+    else:  # read off the run's pattern, which is what the scans below would find
+        system = [[p_entries[c - typical[a], rows(a)] if 0 <= c - typical[a] < k else np.zeros(m)
+                   for a in range(k + 1)] for c in range(k)]
+        zero = [[not known[a][c] for a in range(k + 1)] for c in range(k)]
+    _eliminate(system, zero, k, m, out)
+
+
+def _known_windows(w0, m, typical, order, runs):
+    """Which entries of the strided windows ``w0, w0 + 2, ...`` (``m`` of them) are non-zero,
+    ``known[a][c]`` for row ``a`` and window column ``c``, when all their rows lie in the body of
+    one run of the Oslo pairs (its exact zero pattern) and their index pattern is ``typical``:
+    then every window has the same zeros, those of the run. None otherwise."""
+    k = order
+    last = w0 + 2 * (m - 1) + k
+    for row0, _, _, body_end, nonzero in runs:
+        if not row0 <= w0 <= last < body_end:
+            continue
+        parity = [(w0 + a - row0) % 2 for a in range(k + 1)]
+        lead = 0  # leading zeros of the first row, as _window_systems counts them
+        while lead < k - 1 and not nonzero[parity[0], lead]:
+            lead += 1
+        # Row row0 + 2 t + e starts at column first[row0] + t.
+        offset = [(w0 + a - row0) // 2 - (w0 - row0) // 2 - lead for a in range(k + 1)]
+        if offset != [int(t) for t in typical]:
+            return None
+        return [[0 <= c - typical[a] < k and bool(nonzero[parity[a], c - typical[a]])
+                 for c in range(k)] for a in range(k + 1)]
+    return None
+
+
+def _window_systems(p_entries, p_first, window, typical, order, rows, strided):
+    """The systems of some windows of P.T, ``system[c][a][j] = P[window_j + a, start_j + c]``,
+    and which of their entries are exactly zero in every window, ``zero[c][a]``."""
+    k = order
+    m = len(window)
     # Oslo rows may start with exact zeros, so a window begins at its first row's first non-zero.
     # (Its leading zeros counted entry by entry: argmax over the short axis is slow.)
     leading = p_entries[0, rows(0)] == 0
@@ -494,22 +537,36 @@ def _null_vectors(p_entries, p_first, window, typical, order, out):
             system[c][a] = entries[entry] if 0 <= entry < k else np.zeros(m)
         for c in range(k):
             system[c][a][odd] = picked[c]
-    # Gaussian elimination with partial pivoting, all windows at once. Entries that are exactly
-    # zero in every window of the block (a window's rows touch only some of its columns) are
-    # tracked and their terms skipped: x - f * 0 and x + 0 * y are x, bit for bit.
     zero = [[not (row[0] or row.any()) for row in equation] for equation in system]
+    return system, zero
+
+
+def _eliminate(system, zero, order, m, out):
+    """Unit null vectors of the window systems (:func:`_window_systems`), written to ``out``.
+
+    Gaussian elimination with partial pivoting, all windows at once. Entries that are exactly
+    zero in every window of the block (a window's rows touch only some of its columns) are
+    tracked and their terms skipped: x - f * 0 and x + 0 * y are x, bit for bit."""
+    k = order
     for c in range(k):
         for r in range(c + 1, k):
             if zero[r][c]:
                 continue  # |0| > |pivot| never holds
             swap = np.abs(system[r][c]) > np.abs(system[c][c])
-            if swap.any():
+            swapped = np.flatnonzero(swap)
+            if swapped.size:
+                few = 8 * swapped.size < m  # exchange only those windows' entries (fewer passes)
                 for a in range(c, k + 1):
                     if zero[c][a] and zero[r][a]:
                         continue
                     upper, lower = system[c][a], system[r][a]
-                    system[c][a] = np.where(swap, lower, upper)
-                    system[r][a] = np.where(swap, upper, lower)
+                    if few:  # copies: the entries may be views of P
+                        system[c][a], system[r][a] = upper.copy(), lower.copy()
+                        system[c][a][swapped] = lower[swapped]
+                        system[r][a][swapped] = upper[swapped]
+                    else:
+                        system[c][a] = np.where(swap, lower, upper)
+                        system[r][a] = np.where(swap, upper, lower)
                     zero[c][a] = zero[r][a] = False
         for r in range(c + 1, k):
             if zero[r][c]:
