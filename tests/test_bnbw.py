@@ -163,6 +163,36 @@ def test_oslo_rows_in_pairs_equal_the_gathered_rows(order, monkeypatch):
         np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.parametrize("order", ORDERS)
+def test_shortcuts_of_the_oslo_runs_change_no_bit(order, monkeypatch):
+    """Inside the runs of Oslo pairs, P.T P, P.T x and P x leave out the entries known to be
+    zero, and Q reads its windows' zero pattern off the run (swapping few windows' entries
+    alone): everything equals the scanning path and the path without runs, bit for bit."""
+    rng = np.random.default_rng(20 + order)
+    parts = [np.sort(rng.lognormal(size=3000)), np.sort(rng.integers(0, 60, 900).astype(float)),
+             np.sort(rng.random(3)[rng.integers(0, 3, 1200)] + 1e-9 * rng.standard_normal(1200))]
+    knots = [bnbw.hartley_judd(p, order) for p in parts]
+    values = np.concatenate(parts)
+
+    def everything():
+        b = bnbw.Bases(knots, order, 3)
+        coeffs = b.analyze(values)
+        steps = [(s.p_entries, s.p_first, s.q_entries, s.p_cholesky, s.q_cholesky) for s in b._levels]
+        return steps, coeffs, b.synthesize(coeffs), b.synthesize_detail(coeffs[1]), len(b._levels[0].p_runs)
+
+    monkeypatch.setattr(bnbw, "BLOCK", 64)  # every sequence has runs of pairs
+    with_runs = everything()
+    assert with_runs[-1] == len(parts)
+    monkeypatch.setattr(bnbw, "_known_windows", lambda *args: None)
+    scanned = everything()
+    monkeypatch.setattr(bnbw, "BLOCK", 1 << 20)  # no runs: every row gathered, nothing skipped
+    without = everything()
+    assert without[-1] == 0
+    for other in (scanned, without):
+        for got, want in zip(arrays_of(other[:-1]), arrays_of(with_runs[:-1])):
+            np.testing.assert_array_equal(got, want)
+
+
 def arrays_of(nested):
     """Arrays of a nested tuple/list, in order."""
     if isinstance(nested, np.ndarray):
