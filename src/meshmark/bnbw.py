@@ -38,6 +38,7 @@ True
 """
 from __future__ import annotations
 
+import bisect
 import weakref
 from functools import cached_property
 
@@ -194,7 +195,7 @@ class _Level:
         self.order = order
         self.n_fine = int(n_fine.sum())
         self.n_coarse = int(n_coarse.sum())
-        self.p_entries, self.p_first = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order)
+        self.p_entries, self.p_first, self.p_runs = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order)
         # P[i, p_first[i] + c] = p_entries[c, i]; column j of Q covers fine rows
         # window[j] .. window[j] + order: Q[window[j] + a, j] = q_entries[a, j].
         n_detail = n_fine - n_coarse
@@ -213,7 +214,7 @@ class _Level:
 
     @cached_property
     def q_entries(self):
-        return _detail_columns(self.p_entries, self.p_first, self.window, self.typical, self.order)
+        return _detail_columns(self.p_entries, self.p_first, self.window, self.typical, self.order, self.p_runs)
 
     @cached_property
     def p_cholesky(self):
@@ -248,8 +249,17 @@ class _Level:
 
     def p_times(self, coarse):
         out = np.empty(self.n_fine)
-        for b0 in range(0, self.n_fine, BLOCK):
-            b1 = min(b0 + BLOCK, self.n_fine)
+        done = 0
+        for row0, row1, nonzero, _, _ in self.p_runs:
+            self._p_times_gathered(coarse, done, row0, out)
+            self._p_times_paired(coarse, row0, row1, nonzero, out)
+            done = row1
+        self._p_times_gathered(coarse, done, self.n_fine, out)
+        return out
+
+    def _p_times_gathered(self, coarse, row0, row1, out):
+        for b0 in range(row0, row1, BLOCK):
+            b1 = min(b0 + BLOCK, row1)
             first = self.p_first[b0:b1]
             block = np.zeros(b1 - b0)
             for c in range(self.order):
@@ -257,19 +267,39 @@ class _Level:
                 term *= self.p_entries[c, b0:b1]
                 block += term
             out[b0:b1] = block
-        return out
+
+    def _p_times_paired(self, coarse, row0, row1, nonzero, out):
+        # Rows in pairs (a run of the Oslo pairs): each parity's coarse terms are slices, and
+        # the terms known to be exactly zero are left out. Otherwise as gathered: the same
+        # products added in the same order, and a sum that starts at +0 never holds -0, so
+        # adding +-0 would change no bit.
+        f0 = int(self.p_first[row0])
+        count = (row1 - row0) // 2
+        half = max(BLOCK // 2, 1)
+        for t0 in range(0, count, half):
+            t1 = min(t0 + half, count)
+            for e in range(2):
+                rows = slice(row0 + 2 * t0 + e, row0 + 2 * t1, 2)
+                block = np.zeros(t1 - t0)
+                for c in range(self.order):
+                    if nonzero[e, c]:
+                        term = coarse[f0 + t0 + c:f0 + t1 + c] * self.p_entries[c, rows]
+                        block += term
+                out[rows] = block
 
     @cached_property
     def column_terms(self):
-        return _column_terms(self.p_entries, self.p_first, self.n_coarse, self.order)
+        return _column_terms(self.p_entries, self.p_first, self.n_coarse, self.order, self.p_runs)
 
     def p_transpose_times(self, fine):
         # Coarse column p_first + c collects entry c of each row: a weighted histogram.
         out = np.zeros(self.n_coarse)
         entries, first = self.p_entries, self.p_first
-        for j0, j1, c, r0, r1, pairs in self.column_terms:
-            if pairs:
-                out[j0:j1] += entries[c, r0:r1:2] * fine[r0:r1:2] + entries[c, r0 + 1:r1:2] * fine[r0 + 1:r1:2]
+        for j0, j1, c, r0, r1, nonzero in self.column_terms:
+            if nonzero is not None:
+                terms = _two_rows(r0, r1, nonzero, [c], lambda rows: entries[c, rows] * fine[rows])
+                if terms is not None:
+                    out[j0:j1] += terms
             else:
                 out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
                                           minlength=j1 - j0)
@@ -316,7 +346,13 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     ``fine[i + 1 .. i + order - 1]`` (a product of ``order - 1`` small recurrence matrices),
     computed for all rows of all packed sequences at once, ``BLOCK`` rows at a time so that the
     temporaries stay in cache (every row is computed on its own, so the blocks change no bit).
-    Returns ``(entries (order, n_fine), first column (n_fine,))`` in packed numbering.
+    Returns ``(entries (order, n_fine), first column (n_fine,), runs)`` in packed numbering;
+    ``runs`` lists the rows computed in pairs as ``(row0, row1, nonzero, body_end, body)``: rows
+    ``row0 + 2 t`` and ``row0 + 2 t + 1`` start at column ``first[row0] + t``, and
+    ``nonzero[e, c]`` is False when entry ``c`` is exactly zero in every row ``row0 + e + 2 t``.
+    Away from the clamped end, rows ``row0 .. body_end`` have one exact zero pattern per parity:
+    entry ``c`` of the rows of parity ``e`` is zero in all of them (``body[e, c]`` False) or in
+    none (``body_end`` is ``row0`` if not).
     """
     degree = order - 1
     n = int(n_fine.sum())
@@ -334,10 +370,14 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     pairs = np.minimum(n_coarse - order, (n_fine - 1 - order) // 2) + 1
     paired = pairs >= half
     rest = np.ones(n, dtype=bool)
+    runs = []
     for s in np.flatnonzero(paired):
         row0 = int(fine_starts[s]) + degree
         count = int(pairs[s])
         rest[row0:row0 + 2 * count] = False
+        nonzero = np.zeros((2, order), dtype=bool)
+        body, mixed = np.zeros((2, order), dtype=bool), np.zeros((2, order), dtype=bool)
+        body_pairs = max(count - order, 0)  # the last pairs feel the clamped end knots
         for p0 in range(0, count, half):
             p1 = min(p0 + half, count)
             # nearby[j] = coarse[mu + j - degree + 1] for the pairs p0 .. p1: slices (views),
@@ -352,7 +392,14 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
                 r0, r1 = row0 + 2 * p0 + e, row0 + 2 * p1
                 for c in range(order):
                     entries[c, r0:r1:2] = alpha[c]
+                    nonzero[e, c] |= bool(alpha[c].any())
+                    inside = max(min(p1, body_pairs) - p0, 0)
+                    count_c = np.count_nonzero(alpha[c][:inside])
+                    body[e, c] |= count_c > 0
+                    mixed[e, c] |= 0 < count_c < inside
                 first[r0:r1:2] = np.arange(p0, p1) + coarse_starts[s]
+        body_end = row0 + 2 * body_pairs if not mixed.any() else row0
+        runs.append((row0, row0 + 2 * count, nonzero, body_end, body))
     ends = np.cumsum(n_fine)
     rest = np.flatnonzero(rest)
     for b0 in range(0, len(rest), BLOCK):
@@ -371,7 +418,7 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         for c in range(order):
             entries[c, rows] = alpha[c]
         first[rows] = mu - degree + coarse_starts[sequence]
-    return entries, first
+    return entries, first, runs
 
 
 def _spans(nearby, degree):
@@ -395,7 +442,7 @@ def _oslo(nearby, spans, x, degree, one):
     return alpha
 
 
-def _detail_columns(p_entries, p_first, window, typical_window, order):
+def _detail_columns(p_entries, p_first, window, typical_window, order, runs=()):
     """Columns of Q: for each window of ``order + 1`` fine rows starting at ``window[j]``, the
     unit null vector of that window of ``P.T`` (``order`` coarse columns by ``order + 1`` rows),
     oriented with a positive last entry. Returns ``(order + 1, n_detail)``, computed ``BLOCK``
@@ -411,11 +458,11 @@ def _detail_columns(p_entries, p_first, window, typical_window, order):
     out = np.empty((k + 1, m))
     for j0 in range(0, m, BLOCK):
         j1 = min(j0 + BLOCK, m)
-        _null_vectors(p_entries, p_first, window[j0:j1], typical, k, out[:, j0:j1])
+        _null_vectors(p_entries, p_first, window[j0:j1], typical, k, out[:, j0:j1], runs)
     return out
 
 
-def _null_vectors(p_entries, p_first, window, typical, order, out):
+def _null_vectors(p_entries, p_first, window, typical, order, out, runs=()):
     """:func:`_detail_columns` of some windows, written to ``out`` (order + 1, len(window))."""
     k = order
     m = len(window)
@@ -426,6 +473,44 @@ def _null_vectors(p_entries, p_first, window, typical, order, out):
     def rows(a):
         return slice(w0 + a, w0 + a + 2 * m - 1, 2) if strided else window + a
 
+    known = _known_windows(w0, m, typical, k, runs) if strided else None
+    if known is None:
+        system, zero = _window_systems(p_entries, p_first, window, typical, k, rows, strided)
+    else:  # read off the run's pattern, which is what the scans below would find
+        system = [[p_entries[c - typical[a], rows(a)] if 0 <= c - typical[a] < k else np.zeros(m)
+                   for a in range(k + 1)] for c in range(k)]
+        zero = [[not known[a][c] for a in range(k + 1)] for c in range(k)]
+    _eliminate(system, zero, k, m, out)
+
+
+def _known_windows(w0, m, typical, order, runs):
+    """Which entries of the strided windows ``w0, w0 + 2, ...`` (``m`` of them) are non-zero,
+    ``known[a][c]`` for row ``a`` and window column ``c``, when all their rows lie in the body of
+    one run of the Oslo pairs (its exact zero pattern) and their index pattern is ``typical``:
+    then every window has the same zeros, those of the run. None otherwise."""
+    k = order
+    last = w0 + 2 * (m - 1) + k
+    for row0, _, _, body_end, nonzero in runs:
+        if not row0 <= w0 <= last < body_end:
+            continue
+        parity = [(w0 + a - row0) % 2 for a in range(k + 1)]
+        lead = 0  # leading zeros of the first row, as _window_systems counts them
+        while lead < k - 1 and not nonzero[parity[0], lead]:
+            lead += 1
+        # Row row0 + 2 t + e starts at column first[row0] + t.
+        offset = [(w0 + a - row0) // 2 - (w0 - row0) // 2 - lead for a in range(k + 1)]
+        if offset != [int(t) for t in typical]:
+            return None
+        return [[0 <= c - typical[a] < k and bool(nonzero[parity[a], c - typical[a]])
+                 for c in range(k)] for a in range(k + 1)]
+    return None
+
+
+def _window_systems(p_entries, p_first, window, typical, order, rows, strided):
+    """The systems of some windows of P.T, ``system[c][a][j] = P[window_j + a, start_j + c]``,
+    and which of their entries are exactly zero in every window, ``zero[c][a]``."""
+    k = order
+    m = len(window)
     # Oslo rows may start with exact zeros, so a window begins at its first row's first non-zero.
     # (Its leading zeros counted entry by entry: argmax over the short axis is slow.)
     leading = p_entries[0, rows(0)] == 0
@@ -452,22 +537,36 @@ def _null_vectors(p_entries, p_first, window, typical, order, out):
             system[c][a] = entries[entry] if 0 <= entry < k else np.zeros(m)
         for c in range(k):
             system[c][a][odd] = picked[c]
-    # Gaussian elimination with partial pivoting, all windows at once. Entries that are exactly
-    # zero in every window of the block (a window's rows touch only some of its columns) are
-    # tracked and their terms skipped: x - f * 0 and x + 0 * y are x, bit for bit.
     zero = [[not (row[0] or row.any()) for row in equation] for equation in system]
+    return system, zero
+
+
+def _eliminate(system, zero, order, m, out):
+    """Unit null vectors of the window systems (:func:`_window_systems`), written to ``out``.
+
+    Gaussian elimination with partial pivoting, all windows at once. Entries that are exactly
+    zero in every window of the block (a window's rows touch only some of its columns) are
+    tracked and their terms skipped: x - f * 0 and x + 0 * y are x, bit for bit."""
+    k = order
     for c in range(k):
         for r in range(c + 1, k):
             if zero[r][c]:
                 continue  # |0| > |pivot| never holds
             swap = np.abs(system[r][c]) > np.abs(system[c][c])
-            if swap.any():
+            swapped = np.flatnonzero(swap)
+            if swapped.size:
+                few = 8 * swapped.size < m  # exchange only those windows' entries (fewer passes)
                 for a in range(c, k + 1):
                     if zero[c][a] and zero[r][a]:
                         continue
                     upper, lower = system[c][a], system[r][a]
-                    system[c][a] = np.where(swap, lower, upper)
-                    system[r][a] = np.where(swap, upper, lower)
+                    if few:  # copies: the entries may be views of P
+                        system[c][a], system[r][a] = upper.copy(), lower.copy()
+                        system[c][a][swapped] = lower[swapped]
+                        system[r][a][swapped] = upper[swapped]
+                    else:
+                        system[c][a] = np.where(swap, lower, upper)
+                        system[r][a] = np.where(swap, upper, lower)
                     zero[c][a] = zero[r][a] = False
         for r in range(c + 1, k):
             if zero[r][c]:
@@ -496,11 +595,13 @@ def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
     """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
     k = order
     bands = np.zeros((k, n_coarse))
-    for j0, j1, c, r0, r1, pairs in column_terms:
+    for j0, j1, c, r0, r1, nonzero in column_terms:
         for d in range(k - c):
-            if pairs:  # each column's two rows, summed in row order as a histogram would
-                bands[d, j0:j1] += (p_entries[c, r0:r1:2] * p_entries[c + d, r0:r1:2]
-                                    + p_entries[c, r0 + 1:r1:2] * p_entries[c + d, r0 + 1:r1:2])
+            if nonzero is not None:
+                terms = _two_rows(r0, r1, nonzero, [c, c + d],
+                                  lambda rows: p_entries[c, rows] * p_entries[c + d, rows])
+                if terms is not None:
+                    bands[d, j0:j1] += terms
             else:
                 bands[d, j0:j1] += np.bincount(
                     p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
@@ -509,12 +610,40 @@ def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
     return bands
 
 
-def _column_terms(p_entries, p_first, n_coarse, order):
+def _column_terms(p_entries, p_first, n_coarse, order, runs):
     """What the coarse columns of P collect, ``BLOCK`` columns at a time: ``(j0, j1, c, r0, r1,
-    pairs)`` for the entries ``c`` of rows ``r0 .. r1`` landing in columns ``j0 .. j1``, and
-    whether these are two rows per column (:func:`_in_pairs`). Worked out once per level."""
-    return [(j0, j1, c, r0, r1, _in_pairs(p_first, r0, r1, j0 - c, j1 - j0))
-            for j0, j1, rows in _column_blocks(p_first, n_coarse, order) for c, (r0, r1) in enumerate(rows)]
+    nonzero)`` for the entries ``c`` of rows ``r0 .. r1`` landing in columns ``j0 .. j1``.
+    ``nonzero`` is None unless these are two rows per column (:func:`_in_pairs`); then
+    ``nonzero[e, c']`` is False where entry ``c'`` of rows ``r0 + e, r0 + e + 2, ...`` is known
+    to be exactly zero (rows inside one of the Oslo ``runs``). Worked out once per level."""
+    starts = [run[0] for run in runs]
+    unknown = np.ones((2, order), dtype=bool)
+    terms = []
+    for j0, j1, rows in _column_blocks(p_first, n_coarse, order):
+        for c, (r0, r1) in enumerate(rows):
+            nonzero = None
+            i = bisect.bisect_right(starts, r0) - 1
+            if i >= 0 and r1 <= runs[i][1]:
+                # Inside a run the rows are in pairs by construction: no need to scan them.
+                row0, known = runs[i][0], runs[i][2]
+                if (r0 - row0) % 2 == 0 and r1 - r0 == 2 * (j1 - j0) > 0 and p_first[r0] == j0 - c:
+                    nonzero = known
+            elif _in_pairs(p_first, r0, r1, j0 - c, j1 - j0):
+                nonzero = unknown
+            terms.append((j0, j1, c, r0, r1, nonzero))
+    return terms
+
+
+def _two_rows(r0, r1, nonzero, entries, product):
+    """Column terms of rows ``r0 .. r1`` in pairs: ``product(rows)`` of the first, then of the
+    second row of each column, summed in row order as a histogram would. A parity whose
+    ``entries`` are known to be exactly zero is left out (its product is +-0, and the sums
+    these terms go to start at +0, so they never hold -0 and adding +-0 changes no bit);
+    None when both are."""
+    terms = [product(slice(r0 + e, r1, 2)) for e in range(2) if nonzero[e, entries].all()]
+    if not terms:
+        return None
+    return terms[0] + terms[1] if len(terms) == 2 else terms[0]
 
 
 def _in_pairs(p_first, r0, r1, first_column, columns):
