@@ -65,3 +65,22 @@ def test_a_watermarked_copy_scaled_per_axis_is_read_as_well_as_the_copy_itself(b
     report = meshmark.detect(moved, original, "affine test", record=marked.record)
     assert report.registration["model"] == "affine"
     assert report.ber == plain.ber == 0 and report.detected
+
+
+@pytest.mark.parametrize("spec", ["similarity", "noise:0.003", "smooth:30", "affine:singular_values=1,1.05,0.95",
+                                  "affine:singular_values=0.8,1.25,1+noise:0.001",
+                                  "affine:singular_values=1.4,0.7,0.8,reflect=true"])
+def test_the_same_connectivity_decision_on_a_stride_of_pairs_is_that_of_all_pairs(blob, spec, monkeypatch):
+    from meshmark import affine
+
+    vertices, faces = blob
+    moved, _ = attacks.apply(spec, vertices, faces, seed=4)
+    start = affine.Affine.of(register(moved, faces, vertices, faces).transform)
+    full = affine._pairs_decision(moved, vertices, start, bbox_diagonal(vertices))
+    monkeypatch.setattr(affine, "_DECISION_PAIRS", 200)  # a stride of 12 on this blob's 2,562 vertices
+    strided = affine._by_pairs(moved, vertices, start)
+    assert (strided.transform is None) == (full.transform is None) == spec.startswith(("similarity", "noise", "smooth"))
+    if full.transform is not None:  # the map chosen is the fit of all pairs
+        assert np.array_equal(strided.transform.matrix, full.transform.matrix)
+        assert np.array_equal(strided.transform.translation, full.transform.translation)
+        assert strided.affine_rms == full.affine_rms and strided.similarity_rms == full.similarity_rms

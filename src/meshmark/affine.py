@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .geometry import bbox_diagonal
 from .registration import (Similarity, _query, _subsample, _surface_moments, _Target,
                            _TRIM_FACTOR, _KEEP_QUANTILE, _POINT_WEIGHT_FINE, _SCORE_QUANTILE, _SEARCH_BOUND, register)
 
@@ -45,6 +46,7 @@ _ITERATIONS = 100
 _TOLERANCE = 1e-10
 _MAX_STEP = 0.2  # largest linear change per ICP step (Frobenius norm)
 _FINE_POINTS = 20_000
+_DECISION_PAIRS = 100_000  # vertex pairs the same-connectivity decision is made on (_by_pairs)
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,8 +169,22 @@ def _score(target, points, transform, radius):
 
 
 def _by_pairs(suspect, original, start):
-    """Same connectivity: the closed-form affine fit on the vertex pairs, against the similarity."""
-    diagonal = float(np.linalg.norm(np.ptp(original, axis=0)))
+    """Same connectivity: the closed-form affine fit on the vertex pairs, against the similarity.
+
+    The decision is made on an even stride of about ``_DECISION_PAIRS`` pairs: 12 parameters need
+    far fewer rows than a 10^6-vertex mesh has, and ``GAIN`` tests a ratio of two RMS residuals,
+    which the stride estimates closely. Only a map chosen there is fitted (and decided) again on
+    all pairs, so the map used is the fit of every pair, as before."""
+    diagonal = bbox_diagonal(original)  # np.ptp over axis 0 is 10 x slower
+    stride = max(1, len(suspect) // _DECISION_PAIRS)
+    fit = _pairs_decision(suspect[::stride], original[::stride], start, diagonal)
+    if fit.transform is not None and stride > 1:
+        fit = _pairs_decision(suspect, original, start, diagonal)
+    return fit
+
+
+def _pairs_decision(suspect, original, start, diagonal):
+    """The affine fit of the pairs and whether it beats the similarity ``start`` (:func:`_by_pairs`)."""
 
     def rms(transform, inside=None):
         residual = np.linalg.norm(transform.apply(suspect) - original, axis=1)
