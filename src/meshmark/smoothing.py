@@ -189,19 +189,23 @@ def first_step(vertices, faces, max_vertices=GATE_VERTICES):
     n = len(vertices)
     chosen = np.zeros(n, dtype=bool)
     chosen[:: max(1, -(-n // max_vertices))] = True
-    if not chosen.all():
-        faces = faces[chosen[faces].any(axis=1)]  # every face of a chosen vertex
-    m = len(faces)
-    counts = np.bincount(faces.ravel(), minlength=n)
-    incidence = scipy.sparse.csr_matrix(
-        (np.ones(3 * m), np.argsort(faces.ravel(), kind="stable") // 3, np.concatenate([[0], np.cumsum(counts)])),
-        shape=(n, m))
-    corner_sums = vertices[faces[:, 0]] + vertices[faces[:, 1]] + vertices[faces[:, 2]]
-    # Over a vertex's faces, the two other corners: the face sums minus the vertex itself.
-    neighbours = incidence @ corner_sums - counts[:, None] * vertices
-    mean = np.where(counts[:, None] > 0, neighbours / np.maximum(2 * counts, 1)[:, None], vertices)
-    step = 0.5 * (mean - vertices)
-    step[~chosen] = 0.0
+    if not chosen.all():  # every face of a chosen vertex
+        faces = faces[chosen[faces[:, 0]] | chosen[faces[:, 1]] | chosen[faces[:, 2]]]
+    flat = faces.ravel()
+    counts = np.bincount(flat, minlength=n)
+    # Over a vertex's faces, the two other corners: the face sums minus the vertex itself. A
+    # bincount adds each vertex's faces in face order, as the incidence matrix's product did (the
+    # same sums, with no sort of the incidence); gathers from contiguous coordinate rows.
+    corners = np.ascontiguousarray(faces.T)
+    sums = np.empty((int(chosen.sum()), 3))
+    for axis, row in enumerate(np.ascontiguousarray(vertices.T)):
+        face_sums = row[corners[0]] + row[corners[1]] + row[corners[2]]
+        sums[:, axis] = np.bincount(flat, weights=np.repeat(face_sums, 3), minlength=n)[chosen]
+    count, own = counts[chosen][:, None], vertices[chosen]
+    neighbours = sums - count * own
+    mean = np.where(count > 0, neighbours / np.maximum(2 * count, 1), own)
+    step = np.zeros_like(vertices)
+    step[chosen] = 0.5 * (mean - own)
     return step
 
 
