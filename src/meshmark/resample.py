@@ -89,14 +89,16 @@ def readable_vertices(layout):
     rays = np.ascontiguousarray(layout.rays.T)
     face_normals, normals = layout.face_normals, layout.vertex_normals
     along = dot(normals, rays)
-    facing = np.sign(along)
+    # Each ray turned to face the way its vertex normal does (a sign, so the products with it
+    # are those of multiplying the dot products after): one gather per corner, not two.
+    facing_rays = rays * np.sign(along)
     folded = np.zeros(layout.n, dtype=bool)
     # In chunks of faces whose temporaries stay in cache (several times faster than whole rows).
     for start in range(0, len(faces), _FACE_CHUNK):
         corners = np.ascontiguousarray(faces[start : start + _FACE_CHUNK].T)
         chunk_normals = face_normals[:, start : start + _FACE_CHUNK]
         for v in corners:
-            face_cos = dot(chunk_normals, np.take(rays, v, axis=1)) * facing[v]
+            face_cos = dot(chunk_normals, np.take(facing_rays, v, axis=1))
             folded[v[face_cos < MIN_FAN_COSINE]] = True
     layout.release_face_normals()  # nothing after this test needs them
     readable[used] = (np.abs(along[used]) >= MIN_COSINE) & ~folded[used]
