@@ -543,25 +543,44 @@ def _by_correspondence(suspect, original):
     diagonal = bbox_diagonal(original)
     if np.array_equal(suspect, original):
         return Registration(Similarity.identity(), 0.0, 1.0, 0, 1)
-    transform = _umeyama(suspect, original)
-    residual = np.linalg.norm(transform.apply(suspect) - original, axis=1)
+    # One coordinate per row, (3, n), made once for both fits and their residuals.
+    source, target = np.ascontiguousarray(suspect.T), np.ascontiguousarray(original.T)
+    transform = _umeyama_rows(source, target)
+    residual = _pair_distances(transform, source, target)
     inside = residual <= max(_TRIM_FACTOR * np.median(residual), 1e-12 * diagonal)
     if inside.sum() >= 3 and not inside.all():
-        transform = _umeyama(suspect[inside], original[inside])
-        residual = np.linalg.norm(transform.apply(suspect) - original, axis=1)
+        # (compress keeps the rows contiguous, as the fit's sums want; [:, inside] would not)
+        transform = _umeyama_rows(np.compress(inside, source, axis=1), np.compress(inside, target, axis=1))
+        residual = _pair_distances(transform, source, target)
     rms = float(np.sqrt(np.mean(residual[inside] ** 2)) / diagonal) if diagonal > 0 else 0.0
     return Registration(transform, rms, float(np.mean(inside)), 1, 1)
 
 
+def _pair_distances(transform, source, target):
+    """``|transform(source) - target|`` of paired (3, n) rows: the arithmetic of
+    ``Similarity.apply`` and ``np.linalg.norm`` on (n, 3) rows, without their (n, 3) copies."""
+    scaled = transform.scale * source
+    squares = np.zeros(source.shape[1])
+    for r, t, y in zip(transform.rotation, transform.translation, target):
+        d = r[0] * scaled[0] + r[1] * scaled[1] + r[2] * scaled[2] + t - y
+        squares += d * d
+    return np.sqrt(squares)
+
+
 def _umeyama(source, target):
     """Least-squares similarity mapping `source` points onto paired `target` points."""
-    # Means are taken relative to a member point: far from the origin, rounding in a
-    # plain mean would go straight into the translation.
-    source_ref, target_ref = source[0], target[0]
     # Coordinates as rows, (3, n): sums along contiguous rows are several times faster than
     # over the rows of an (n, 3) array (and pairwise, so more accurate).
-    x = np.ascontiguousarray((source - source_ref).T)
-    y = np.ascontiguousarray((target - target_ref).T)
+    return _umeyama_rows(np.ascontiguousarray(source.T), np.ascontiguousarray(target.T))
+
+
+def _umeyama_rows(source, target):
+    """:func:`_umeyama` of points given as (3, n) rows."""
+    # Means are taken relative to a member point: far from the origin, rounding in a
+    # plain mean would go straight into the translation.
+    source_ref, target_ref = source[:, 0].copy(), target[:, 0].copy()
+    x = source - source_ref[:, None]
+    y = target - target_ref[:, None]
     source_mean, target_mean = x.mean(axis=1), y.mean(axis=1)
     x -= source_mean[:, None]
     y -= target_mean[:, None]
