@@ -156,7 +156,10 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None):
     if len(faces) == 0 or _at_rounding_level(total, deviation.size // 3, original):
         return unchanged
     step = first_step(original, faces) if step is None else step
-    if _explained(deviation, [step]) < GATE_SHARE:
+    # The test's sums on the vertices the step moves (an even stride of them on a large mesh):
+    # the others add nothing to them but time. Its share is still of the whole deviation.
+    probe, flat = step.any(axis=1), deviation.ravel()
+    if _explained(deviation[probe], [step[probe]], float(flat @ flat)) < GATE_SHARE:
         return unchanged
     walks = _walks(walks, original, faces)
     # Differences from the original are small, so float32 keeps them to ~1e-7 of their size
@@ -244,16 +247,17 @@ def _unit_translation(n, axis):
     return column
 
 
-def _explained(deviation, templates):
-    """Share of ``deviation``'s squared norm that the span of ``templates`` explains (normal
-    equations: the templates are few, the rows many)."""
+def _explained(deviation, templates, total=None):
+    """Share of ``deviation``'s squared norm (or of ``total``, that of a deviation these rows
+    are part of) that the span of ``templates`` explains (normal equations: the templates are
+    few, the rows many)."""
     flat = deviation.ravel()
     design = np.stack([t.ravel() for t in templates], axis=1)
     gram, moments = design.T @ design, design.T @ flat
     if not np.any(gram):
         return 0.0
     coefficients = np.linalg.lstsq(gram, moments, rcond=None)[0]
-    return float(moments @ coefficients) / float(flat @ flat)
+    return float(moments @ coefficients) / (float(flat @ flat) if total is None else total)
 
 
 @dataclass
@@ -303,6 +307,12 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     total = float(measured @ measured)
     if len(faces) == 0 or known.sum() < 64 or _at_rounding_level(total, len(measured), original):
         return unchanged
+    step = first_step(original, faces) if step is None else step
+    # The test's sums on the vertices the step moves, as for cancel_smoothing: gathering the
+    # others cost more than the test.
+    probe = known & step.any(axis=1)
+    if _explained(deviation[probe], [_ray_field(step[probe], rays[probe], normals[probe])], total) < GATE_SHARE:
+        return unchanged
     rays, normals = rays[known], normals[known]
     cosine = np.einsum("ij,ij->i", rays, normals)
     along = normals / cosine[:, None]  # d . along = the change of the distance along the ray
@@ -310,9 +320,6 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     def field(displacement):
         return np.einsum("ij,ij->i", displacement[known], along)
 
-    step = first_step(original, faces) if step is None else step
-    if _explained(measured, [field(step)]) < GATE_SHARE:
-        return unchanged
     walks = _walks(walks, original, faces)
     columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
     columns += [along[:, axis] for axis in range(3)]  # translation
@@ -326,3 +333,10 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     out = deviation.copy()
     out[known] = residual
     return RayCancellation(out, True, explained)
+
+
+def _ray_field(displacement, rays, normals):
+    """The change of the distance along each ray that a displacement of the surface makes,
+    ``(d . normal) / (ray . normal)`` (the arithmetic of ``cancel_along_rays``'s fields)."""
+    along = normals / np.einsum("ij,ij->i", rays, normals)[:, None]
+    return np.einsum("ij,ij->i", displacement, along)
