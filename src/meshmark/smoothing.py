@@ -72,9 +72,12 @@ def cotangent(vertices, faces):
     faces = np.asarray(faces, dtype=np.int64)
     n = len(vertices)
     rows, cols, weights = [], [], []
+    # Each corner's coordinates gathered once (np.take: faster than fancy indexing), not twice
+    # per angle.
+    points = [np.take(vertices, faces[:, corner], axis=0) for corner in range(3)]
     for corner in range(3):
         i, j, k = faces[:, corner], faces[:, (corner + 1) % 3], faces[:, (corner + 2) % 3]
-        a, b = vertices[i] - vertices[k], vertices[j] - vertices[k]
+        a, b = points[corner] - points[(corner + 2) % 3], points[(corner + 1) % 3] - points[(corner + 2) % 3]
         sine = np.linalg.norm(np.cross(a, b), axis=1)
         cot = np.einsum("ij,ij->i", a, b) / np.where(sine > 0, sine, np.inf)  # the angle at k faces edge ij
         rows += [i, j]
