@@ -17,11 +17,14 @@ of whatever the fit leaves.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
 
+from ._threads import pool_threads
 from .geometry import bbox_diagonal
 
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
@@ -112,7 +115,25 @@ class Cancellation:
 def lazy_walks(vertices, faces):
     """The two smoothing families the fits use: ``(I + P) / 2`` for the uniform and the
     cotangent averaging operator ``P`` (build once per original, reuse for every suspect)."""
-    return [_lazy(umbrella(len(vertices), faces)), _lazy(cotangent(vertices, faces))]
+    return _on_threads([lambda: _lazy(umbrella(len(vertices), faces)), lambda: _lazy(cotangent(vertices, faces))])
+
+
+def _on_threads(tasks):
+    """The results of ``tasks`` (callables), in order, each on a thread of its own when the
+    process may use more than one core (``MESHMARK_THREADS``): scipy's sparse products and
+    numpy's arithmetic release the GIL, and each task computes what it would alone."""
+    if len(tasks) < 2 or pool_threads() == 1 or (os.cpu_count() or 1) < 2:
+        return [task() for task in tasks]
+    with ThreadPoolExecutor(len(tasks)) as pool:
+        return [future.result() for future in [pool.submit(task) for task in tasks]]
+
+
+def _smoothing_columns(walks, original, column):
+    """``column(change)`` of each change of :func:`_smoothings`, in its order, each walk's
+    powers on a thread of their own (:func:`_on_threads`)."""
+    per_walk = _on_threads([lambda walk=walk: [column(change) for change in _smoothings([walk], original)]
+                            for walk in walks])
+    return [values for columns in per_walk for values in columns]
 
 
 def cancel_smoothing(suspect, original, faces, walks=None, step=None):
@@ -167,7 +188,7 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None):
     walks = _walks(walks, original, faces)
     # Differences from the original are small, so float32 keeps them to ~1e-7 of their size
     # (far below the watermark) at half the memory of a million-vertex fit.
-    templates = [change.astype(np.float32) for change in _smoothings(walks, original)]
+    templates = _smoothing_columns(walks, original, lambda change: change.astype(np.float32))
     rows = np.arange(0, len(original), max(1, -(-len(original) // FIT_VERTICES)))
     columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis) for axis in range(3)]
     design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
@@ -326,7 +347,7 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     walks = _walks(walks, original, faces)
     columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
     columns += [along[:, axis] for axis in range(3)]  # translation
-    columns += [field(change) for change in _smoothings(walks, original)]
+    columns += _smoothing_columns(walks, original, field)
     design = np.stack(columns, axis=1)
     coefficients, *_ = np.linalg.lstsq(design, measured, rcond=None)
     residual = measured - design @ coefficients
