@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import bbox_diagonal
+from .geometry import bbox_diagonal, same_array
 from .registration import (Similarity, _query, _subsample, _surface_moments, _Target,
                            _TRIM_FACTOR, _KEEP_QUANTILE, _POINT_WEIGHT_FINE, _SCORE_QUANTILE, _SEARCH_BOUND, register)
 
@@ -123,7 +123,7 @@ def fit_affine(suspect_vertices, suspect_faces, original_vertices, original_face
     faces = None if suspect_faces is None else np.asarray(suspect_faces)
     rng = np.random.default_rng(0 if rng is None else rng)
     start = Affine.of(similarity)
-    if faces is not None and len(suspect) == len(original) and np.array_equal(faces, original_faces):
+    if faces is not None and len(suspect) == len(original) and same_array(faces, original_faces):
         return _by_pairs(suspect, original, start)
     target = _Target(original, np.asarray(original_faces, dtype=np.int64), rng)
     fine = suspect[_subsample(len(suspect), _FINE_POINTS, rng)]

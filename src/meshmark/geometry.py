@@ -52,6 +52,16 @@ def range_problem(vertices):
     return None
 
 
+def same_array(a, b):
+    """``np.array_equal(a, b)``, at once when both are the same array: detection asks it of one
+    (m, 3) face array several times, each full comparison a pass over every face.
+
+    >>> faces = np.array([[0, 1, 2]]); same_array(faces, faces), same_array(faces, faces[:, ::-1])
+    (True, False)
+    """
+    return a is b or bool(np.array_equal(a, b))
+
+
 def bbox_diagonal(vertices):
     """Length of the bounding-box diagonal of (n, 3) points (0 for no points)."""
     if len(vertices) == 0:

@@ -32,7 +32,7 @@ from itertools import permutations, product
 import numpy as np
 
 from .errors import ParameterError
-from .geometry import bbox_diagonal, corners, cross, length, unit_normals, vertex_normals
+from .geometry import bbox_diagonal, corners, cross, length, same_array, unit_normals, vertex_normals
 from ._threads import pool_threads
 
 # Sizes of the point sets used by the stages; chosen so that 2-million-vertex meshes
@@ -263,7 +263,7 @@ def register(
     if not isinstance(tolerance, (int, float, np.number)) or not (np.isfinite(tolerance) and tolerance > 0):
         raise ParameterError(f"tolerance must be a positive number, got {tolerance!r}")
     rng = np.random.default_rng(0 if rng is None else rng)
-    if suspect_faces is not None and len(suspect) == len(original) and np.array_equal(suspect_faces, original_faces):
+    if suspect_faces is not None and len(suspect) == len(original) and same_array(suspect_faces, original_faces):
         return _by_correspondence(suspect, original)
 
     target = _Target(original, original_faces, rng)

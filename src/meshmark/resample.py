@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import boundary_vertices, dot
+from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from .smoothing import cancel_along_rays, cancel_smoothing
 
@@ -130,7 +130,7 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     started = time.perf_counter()
     readable = readable_vertices(layout) if readable is None else readable
     readable_done = time.perf_counter()  # counted as resampling, not smoothing
-    same_connectivity = len(suspect_vertices) == layout.n and np.array_equal(np.asarray(suspect_faces), layout.faces)
+    same_connectivity = len(suspect_vertices) == layout.n and same_array(np.asarray(suspect_faces), layout.faces)
     # Smoothing moves the original far more than the mark: what a fit of the original's own
     # smoothings explains is taken out, exactly on the vertices when the suspect keeps the
     # connectivity, else along the rays after resampling (shares of the change, by stage).

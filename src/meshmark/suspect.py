@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .affine import fit_affine
-from .geometry import Welded
+from .geometry import Welded, same_array
 from .registration import register, shared_targets
 from .smoothing import cancel_smoothing
 
@@ -66,12 +66,13 @@ def suspect_poses(suspect_vertices, suspect_faces, original_vertices, original_f
     welded = welded or Welded.of(original_vertices, original_faces)
     reference = (welded.vertices, welded.faces)
     seamed = (len(welded.vertices) < len(original_vertices) and len(suspect_vertices) == len(original_vertices)
-              and np.array_equal(suspect_faces, original_faces))
+              and same_array(suspect_faces, original_faces))
     if seamed:
         reference = (original_vertices, original_faces)
     # The same triangles wound the other way (a mirrored copy keeps its faces facing out that
     # way) are the same correspondence: read them as the original's.
-    if (len(suspect_vertices) == len(reference[0]) and np.shape(suspect_faces) == np.shape(reference[1])
+    if (suspect_faces is not reference[1] and len(suspect_vertices) == len(reference[0])
+            and np.shape(suspect_faces) == np.shape(reference[1])
             and np.array_equal(np.asarray(suspect_faces)[:, ::-1], reference[1])):
         suspect_faces = reference[1]
     poses = [(suspect_vertices, suspect_faces, no_registration())]

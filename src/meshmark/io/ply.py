@@ -333,7 +333,12 @@ def _load_ply_binary(path, data, header, vertex, xyz, face, face_prop, strips_el
     if faces is None:
         faces = np.empty((0, 3), dtype=np.int64)
     faces, triangulated = _with_strips(faces, triangulated, strip_faces)
-    xyz_values = np.column_stack([records[f"p{i}"].astype(np.float64) for i in xyz])
+    types = {records.dtype[f"p{i}"] for i in xyz}
+    if tuple(xyz) == (0, 1, 2) and len(records.dtype.names) == 3 and len(types) == 1:
+        # Records of x, y, z alone (as meshmark writes them): one (n, 3) copy, not three columns.
+        xyz_values = records.view((types.pop(), 3)).astype(np.float64)
+    else:
+        xyz_values = np.column_stack([records[f"p{i}"].astype(np.float64) for i in xyz])
     source = _PlyBinarySource(data, header, vertex, xyz, order, vstart, vstop)
     return MeshData(Path(path), "ply", xyz_values, faces, triangulated, header.encoding, source)
 
