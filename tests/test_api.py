@@ -1,12 +1,13 @@
 """End to end through the Python API, on the shared real meshes and on generated ones."""
 import json
+import os
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 import meshmark
-from meshmark import io
+from meshmark import attacks, io
 from meshmark.demo import demo_mesh
 
 KEY = "api tests key"
@@ -359,3 +360,28 @@ def test_the_read_back_reads_the_bytes_as_written_without_the_smoothing_fits(tmp
     marked.save(tmp_path / "marked.ply")
     monkeypatch.undo()
     assert meshmark.detect(tmp_path / "marked.ply", (vertices, faces), KEY).detected
+
+
+@pytest.mark.parametrize("threads", ["1", "2"])
+def test_the_original_prepared_on_a_second_core_reads_as_on_one(threads, monkeypatch):
+    vertices, faces = demo_mesh()
+    marked = meshmark.embed((vertices, faces), "ahead", bits=16, measure=False)
+    noisy = attacks.apply("noise:0.001", marked.vertices, faces, seed=1)[0]
+    monkeypatch.setenv("MESHMARK_THREADS", "1")
+    alone = meshmark.detect((noisy, faces), (vertices, faces), "ahead", record=marked.record)
+    monkeypatch.setenv("MESHMARK_THREADS", threads)
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    report = meshmark.detect((noisy, faces), (vertices, faces), "ahead", record=marked.record)
+    assert ("prepare_wait" in report.timing) == (threads == "2") and "prepare_wait" not in alone.timing
+    assert report.detected and report.p_false_positive == alone.p_false_positive
+    assert np.array_equal(report.bits, alone.bits) and np.array_equal(report.bit_scores, alone.bit_scores)
+    assert np.array_equal(report.vertex_deviation, alone.vertex_deviation, equal_nan=True)
+    # An error of the original's layout is the same error, from either thread.
+    from meshmark.schemes.bnbw import BNBWScheme
+
+    def refuse(*args):
+        raise meshmark.ParameterError("no layout")
+
+    monkeypatch.setattr(BNBWScheme, "layout", refuse)
+    with pytest.raises(meshmark.ParameterError, match=r": no layout$"):
+        meshmark.detect((noisy, faces), (vertices, faces), "ahead", record=marked.record)

@@ -9,6 +9,12 @@ import os
 VARIABLE = "MESHMARK_THREADS"
 
 
+def second_core() -> bool:
+    """Whether this process may run work on a second core beside its own: there is one, and it
+    is not one of a pool's workers limited to one thread (``MESHMARK_THREADS=1``)."""
+    return pool_threads() != 1 and (os.cpu_count() or 1) > 1
+
+
 def pool_threads() -> int:
     """``MESHMARK_THREADS`` when it is a positive integer, else -1 (every core, scipy's convention).
 

@@ -24,6 +24,7 @@ import os
 import threading
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from . import budget, decoding, io, metrics, payload as payloads, schemes, stati
 from .errors import MeshFileError, ParameterError, RecordError
 from .geometry import Welded, bbox_diagonal, bbox_extents, range_problem
 from .io.atomic import JSON_MODE, Transaction, check_target, json_bytes, remove_stale
+from ._threads import second_core
 from .keys import as_key
 from .record import check_record, load_record, make_record, mesh_hash, record_path_for, verify_record
 
@@ -554,6 +556,13 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     if message is not None:
         payloads.message_bytes(message, payloads.DEFAULT_MAX_MESSAGE_BYTES)  # a bad --message fails early
     timing["load"] = time.perf_counter() - started
+    # What the scheme needs of the original alone (bnbw: the layout, readable vertices, first
+    # smoothing step) is made on a second core while the suspect is registered.
+    ahead = None
+    if layout is None and welded is not None and second_core():
+        pool = ThreadPoolExecutor(1)
+        ahead = pool.submit(chosen.prepare_original, welded.vertices, welded.faces, params)
+        pool.shutdown(wait=False)  # the task runs to its end, then its thread exits
 
     started = time.perf_counter()
     step("register")
@@ -563,6 +572,13 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
         suspect_mesh.vertices, suspect_mesh.faces, original_mesh.vertices if original_mesh else None,
         original_mesh.faces if original_mesh else None, welded, registration=registration)
     timing["register"] = time.perf_counter() - started
+    if ahead is not None:
+        started = time.perf_counter()
+        try:
+            layout = ahead.result()
+        except ParameterError as error:  # as extract's below: the parameters are the record's
+            raise ParameterError(f"{where or suspect_mesh.name}: {error}") from None
+        timing["prepare_wait"] = time.perf_counter() - started
 
     started = time.perf_counter()
     step("resample and decode")

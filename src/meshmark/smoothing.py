@@ -17,14 +17,13 @@ of whatever the fit leaves.
 from __future__ import annotations
 
 import math
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
 
-from ._threads import pool_threads
+from ._threads import second_core
 from .geometry import bbox_diagonal
 
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
@@ -122,7 +121,7 @@ def _on_threads(tasks):
     """The results of ``tasks`` (callables), in order, each on a thread of its own when the
     process may use more than one core (``MESHMARK_THREADS``): scipy's sparse products and
     numpy's arithmetic release the GIL, and each task computes what it would alone."""
-    if len(tasks) < 2 or pool_threads() == 1 or (os.cpu_count() or 1) < 2:
+    if len(tasks) < 2 or not second_core():
         return [task() for task in tasks]
     with ThreadPoolExecutor(len(tasks)) as pool:
         return [future.result() for future in [pool.submit(task) for task in tasks]]

@@ -143,6 +143,12 @@ class Scheme(abc.ABC):
         None for a blind scheme). ``options`` switches the scheme's detector stages (its own
         options object; None for the defaults)."""
 
+    def prepare_original(self, original_vertices, original_faces, params):
+        """What ``extract`` computes of the original alone, made ahead (detection makes it on a
+        second thread while it registers the suspect) and handed to ``extract`` as ``layout``;
+        None (the default) when the scheme makes nothing ahead."""
+        return None
+
     def read_back_options(self):
         """Detector options for reading the scheme's own output back exactly as it was written
         (nothing was done to it, so stages that undo attacks can be left out): None for the

@@ -117,6 +117,14 @@ class BNBWScheme(Scheme):
         """The original's :class:`~meshmark.layout.Layout` for these parameters."""
         return Layout(vertices, faces, params["sections"], params["level"], params["order"], params["layout"])
 
+    def prepare_original(self, vertices, faces, params):
+        """The original's layout with all that detection needs of the original alone made: its
+        readable vertices and its first smoothing step (both kept in the layout)."""
+        layout = self.layout(vertices, faces, params)
+        readable_vertices(layout)
+        layout.first_step  # noqa: B018 (made and kept)
+        return layout
+
     def embed(self, vertices, faces, key, bits, **params):
         params = self._resolve(params)
         started = time.perf_counter()
