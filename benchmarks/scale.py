@@ -76,7 +76,9 @@ def measure(path, repeat):
         "embed": embed[0], "embed_cpu": embed[1], "detect": detect[0], "detect_cpu": detect[1],
         "register": t["register"], "smoothing": t.get("extract_smoothing", 0.0),
         "resample": t.get("extract_resample", 0.0),
-        "analysis": t.get("extract_prepare", 0.0) + t.get("extract_decode", 0.0) + t.get("extract_tamper", 0.0),
+        # The original's layout: extract_prepare, or the wait for it when made on a second thread.
+        "analysis": (t.get("extract_prepare", 0.0) + t.get("prepare_wait", 0.0) + t.get("extract_decode", 0.0)
+                     + t.get("extract_tamper", 0.0)),
         "ber": detect[2].ber, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }))
 
