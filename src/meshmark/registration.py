@@ -550,7 +550,8 @@ def _by_correspondence(suspect, original):
     inside = residual <= max(_TRIM_FACTOR * np.median(residual), 1e-12 * diagonal)
     if inside.sum() >= 3 and not inside.all():
         # (compress keeps the rows contiguous, as the fit's sums want; [:, inside] would not)
-        transform = _umeyama_rows(np.compress(inside, source, axis=1), np.compress(inside, target, axis=1))
+        transform = _umeyama_rows(np.compress(inside, source, axis=1), np.compress(inside, target, axis=1),
+                                  scratch=True)
         residual = _pair_distances(transform, source, target)
     rms = float(np.sqrt(np.mean(residual[inside] ** 2)) / diagonal) if diagonal > 0 else 0.0
     return Registration(transform, rms, float(np.mean(inside)), 1, 1)
@@ -574,13 +575,19 @@ def _umeyama(source, target):
     return _umeyama_rows(np.ascontiguousarray(source.T), np.ascontiguousarray(target.T))
 
 
-def _umeyama_rows(source, target):
-    """:func:`_umeyama` of points given as (3, n) rows."""
+def _umeyama_rows(source, target, scratch=False):
+    """:func:`_umeyama` of points given as (3, n) rows; with ``scratch`` they are the caller's
+    copies, centred in place (two (3, n) arrays fewer at once)."""
     # Means are taken relative to a member point: far from the origin, rounding in a
     # plain mean would go straight into the translation.
     source_ref, target_ref = source[:, 0].copy(), target[:, 0].copy()
-    x = source - source_ref[:, None]
-    y = target - target_ref[:, None]
+    if scratch:
+        x, y = source, target
+        x -= source_ref[:, None]
+        y -= target_ref[:, None]
+    else:
+        x = source - source_ref[:, None]
+        y = target - target_ref[:, None]
     source_mean, target_mean = x.mean(axis=1), y.mean(axis=1)
     x -= source_mean[:, None]
     y -= target_mean[:, None]
