@@ -86,19 +86,19 @@ def readable_vertices(layout):
         return readable
     used = layout.used
     # Geometry one coordinate per row, (3, n) and (3, m): whole-array passes stay contiguous.
-    rays = np.ascontiguousarray(layout.rays.T)
+    rays = np.array(layout.rays.T, order="C")  # a copy, turned in place below
     face_normals, normals = layout.face_normals, layout.vertex_normals
     along = dot(normals, rays)
     # Each ray turned to face the way its vertex normal does (a sign, so the products with it
     # are those of multiplying the dot products after): one gather per corner, not two.
-    facing_rays = rays * np.sign(along)
+    rays *= np.sign(along)
     folded = np.zeros(layout.n, dtype=bool)
     # In chunks of faces whose temporaries stay in cache (several times faster than whole rows).
     for start in range(0, len(faces), _FACE_CHUNK):
         corners = np.ascontiguousarray(faces[start : start + _FACE_CHUNK].T)
         chunk_normals = face_normals[:, start : start + _FACE_CHUNK]
         for v in corners:
-            face_cos = dot(chunk_normals, np.take(facing_rays, v, axis=1))
+            face_cos = dot(chunk_normals, np.take(rays, v, axis=1))
             folded[v[face_cos < MIN_FAN_COSINE]] = True
     layout.release_face_normals()  # nothing after this test needs them
     readable[used] = (np.abs(along[used]) >= MIN_COSINE) & ~folded[used]
