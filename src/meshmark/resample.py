@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import boundary_vertices, dot
+from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from .smoothing import cancel_along_rays, cancel_smoothing
 
@@ -86,17 +86,19 @@ def readable_vertices(layout):
         return readable
     used = layout.used
     # Geometry one coordinate per row, (3, n) and (3, m): whole-array passes stay contiguous.
-    rays = np.ascontiguousarray(layout.rays.T)
+    rays = np.array(layout.rays.T, order="C")  # a copy, turned in place below
     face_normals, normals = layout.face_normals, layout.vertex_normals
     along = dot(normals, rays)
-    facing = np.sign(along)
+    # Each ray turned to face the way its vertex normal does (a sign, so the products with it
+    # are those of multiplying the dot products after): one gather per corner, not two.
+    rays *= np.sign(along)
     folded = np.zeros(layout.n, dtype=bool)
     # In chunks of faces whose temporaries stay in cache (several times faster than whole rows).
     for start in range(0, len(faces), _FACE_CHUNK):
         corners = np.ascontiguousarray(faces[start : start + _FACE_CHUNK].T)
         chunk_normals = face_normals[:, start : start + _FACE_CHUNK]
         for v in corners:
-            face_cos = dot(chunk_normals, np.take(rays, v, axis=1)) * facing[v]
+            face_cos = dot(chunk_normals, np.take(rays, v, axis=1))
             folded[v[face_cos < MIN_FAN_COSINE]] = True
     layout.release_face_normals()  # nothing after this test needs them
     readable[used] = (np.abs(along[used]) >= MIN_COSINE) & ~folded[used]
@@ -128,7 +130,7 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     started = time.perf_counter()
     readable = readable_vertices(layout) if readable is None else readable
     readable_done = time.perf_counter()  # counted as resampling, not smoothing
-    same_connectivity = len(suspect_vertices) == layout.n and np.array_equal(np.asarray(suspect_faces), layout.faces)
+    same_connectivity = len(suspect_vertices) == layout.n and same_array(np.asarray(suspect_faces), layout.faces)
     # Smoothing moves the original far more than the mark: what a fit of the original's own
     # smoothings explains is taken out, exactly on the vertices when the suspect keeps the
     # connectivity, else along the rays after resampling (shares of the change, by stage).

@@ -17,11 +17,13 @@ of whatever the fit leaves.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
 
+from ._threads import second_core
 from .geometry import bbox_diagonal
 
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
@@ -72,9 +74,12 @@ def cotangent(vertices, faces):
     faces = np.asarray(faces, dtype=np.int64)
     n = len(vertices)
     rows, cols, weights = [], [], []
+    # Each corner's coordinates gathered once (np.take: faster than fancy indexing), not twice
+    # per angle.
+    points = [np.take(vertices, faces[:, corner], axis=0) for corner in range(3)]
     for corner in range(3):
         i, j, k = faces[:, corner], faces[:, (corner + 1) % 3], faces[:, (corner + 2) % 3]
-        a, b = vertices[i] - vertices[k], vertices[j] - vertices[k]
+        a, b = points[corner] - points[(corner + 2) % 3], points[(corner + 1) % 3] - points[(corner + 2) % 3]
         sine = np.linalg.norm(np.cross(a, b), axis=1)
         cot = np.einsum("ij,ij->i", a, b) / np.where(sine > 0, sine, np.inf)  # the angle at k faces edge ij
         rows += [i, j]
@@ -109,7 +114,25 @@ class Cancellation:
 def lazy_walks(vertices, faces):
     """The two smoothing families the fits use: ``(I + P) / 2`` for the uniform and the
     cotangent averaging operator ``P`` (build once per original, reuse for every suspect)."""
-    return [_lazy(umbrella(len(vertices), faces)), _lazy(cotangent(vertices, faces))]
+    return _on_threads([lambda: _lazy(umbrella(len(vertices), faces)), lambda: _lazy(cotangent(vertices, faces))])
+
+
+def _on_threads(tasks):
+    """The results of ``tasks`` (callables), in order, each on a thread of its own when the
+    process may use more than one core (``MESHMARK_THREADS``): scipy's sparse products and
+    numpy's arithmetic release the GIL, and each task computes what it would alone."""
+    if len(tasks) < 2 or not second_core():
+        return [task() for task in tasks]
+    with ThreadPoolExecutor(len(tasks)) as pool:
+        return [future.result() for future in [pool.submit(task) for task in tasks]]
+
+
+def _smoothing_columns(walks, original, column):
+    """``column(change)`` of each change of :func:`_smoothings`, in its order, each walk's
+    powers on a thread of their own (:func:`_on_threads`)."""
+    per_walk = _on_threads([lambda walk=walk: [column(change) for change in _smoothings([walk], original)]
+                            for walk in walks])
+    return [values for columns in per_walk for values in columns]
 
 
 def cancel_smoothing(suspect, original, faces, walks=None, step=None):
@@ -156,12 +179,15 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None):
     if len(faces) == 0 or _at_rounding_level(total, deviation.size // 3, original):
         return unchanged
     step = first_step(original, faces) if step is None else step
-    if _explained(deviation, [step]) < GATE_SHARE:
+    # The test's sums on the vertices the step moves (an even stride of them on a large mesh):
+    # the others add nothing to them but time. Its share is still of the whole deviation.
+    probe, flat = step.any(axis=1), deviation.ravel()
+    if _explained(deviation[probe], [step[probe]], float(flat @ flat)) < GATE_SHARE:
         return unchanged
     walks = _walks(walks, original, faces)
     # Differences from the original are small, so float32 keeps them to ~1e-7 of their size
     # (far below the watermark) at half the memory of a million-vertex fit.
-    templates = [change.astype(np.float32) for change in _smoothings(walks, original)]
+    templates = _smoothing_columns(walks, original, lambda change: change.astype(np.float32))
     rows = np.arange(0, len(original), max(1, -(-len(original) // FIT_VERTICES)))
     columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis) for axis in range(3)]
     design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
@@ -189,19 +215,23 @@ def first_step(vertices, faces, max_vertices=GATE_VERTICES):
     n = len(vertices)
     chosen = np.zeros(n, dtype=bool)
     chosen[:: max(1, -(-n // max_vertices))] = True
-    if not chosen.all():
-        faces = faces[chosen[faces].any(axis=1)]  # every face of a chosen vertex
-    m = len(faces)
-    counts = np.bincount(faces.ravel(), minlength=n)
-    incidence = scipy.sparse.csr_matrix(
-        (np.ones(3 * m), np.argsort(faces.ravel(), kind="stable") // 3, np.concatenate([[0], np.cumsum(counts)])),
-        shape=(n, m))
-    corner_sums = vertices[faces[:, 0]] + vertices[faces[:, 1]] + vertices[faces[:, 2]]
-    # Over a vertex's faces, the two other corners: the face sums minus the vertex itself.
-    neighbours = incidence @ corner_sums - counts[:, None] * vertices
-    mean = np.where(counts[:, None] > 0, neighbours / np.maximum(2 * counts, 1)[:, None], vertices)
-    step = 0.5 * (mean - vertices)
-    step[~chosen] = 0.0
+    if not chosen.all():  # every face of a chosen vertex
+        faces = faces[chosen[faces[:, 0]] | chosen[faces[:, 1]] | chosen[faces[:, 2]]]
+    flat = faces.ravel()
+    counts = np.bincount(flat, minlength=n)
+    # Over a vertex's faces, the two other corners: the face sums minus the vertex itself. A
+    # bincount adds each vertex's faces in face order, as the incidence matrix's product did (the
+    # same sums, with no sort of the incidence); gathers from contiguous coordinate rows.
+    corners = np.ascontiguousarray(faces.T)
+    sums = np.empty((int(chosen.sum()), 3))
+    for axis, row in enumerate(np.ascontiguousarray(vertices.T)):
+        face_sums = row[corners[0]] + row[corners[1]] + row[corners[2]]
+        sums[:, axis] = np.bincount(flat, weights=np.repeat(face_sums, 3), minlength=n)[chosen]
+    count, own = counts[chosen][:, None], vertices[chosen]
+    neighbours = sums - count * own
+    mean = np.where(count > 0, neighbours / np.maximum(2 * count, 1), own)
+    step = np.zeros_like(vertices)
+    step[chosen] = 0.5 * (mean - own)
     return step
 
 
@@ -240,16 +270,17 @@ def _unit_translation(n, axis):
     return column
 
 
-def _explained(deviation, templates):
-    """Share of ``deviation``'s squared norm that the span of ``templates`` explains (normal
-    equations: the templates are few, the rows many)."""
+def _explained(deviation, templates, total=None):
+    """Share of ``deviation``'s squared norm (or of ``total``, that of a deviation these rows
+    are part of) that the span of ``templates`` explains (normal equations: the templates are
+    few, the rows many)."""
     flat = deviation.ravel()
     design = np.stack([t.ravel() for t in templates], axis=1)
     gram, moments = design.T @ design, design.T @ flat
     if not np.any(gram):
         return 0.0
     coefficients = np.linalg.lstsq(gram, moments, rcond=None)[0]
-    return float(moments @ coefficients) / float(flat @ flat)
+    return float(moments @ coefficients) / (float(flat @ flat) if total is None else total)
 
 
 @dataclass
@@ -299,6 +330,12 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     total = float(measured @ measured)
     if len(faces) == 0 or known.sum() < 64 or _at_rounding_level(total, len(measured), original):
         return unchanged
+    step = first_step(original, faces) if step is None else step
+    # The test's sums on the vertices the step moves, as for cancel_smoothing: gathering the
+    # others cost more than the test.
+    probe = known & step.any(axis=1)
+    if _explained(deviation[probe], [_ray_field(step[probe], rays[probe], normals[probe])], total) < GATE_SHARE:
+        return unchanged
     rays, normals = rays[known], normals[known]
     cosine = np.einsum("ij,ij->i", rays, normals)
     along = normals / cosine[:, None]  # d . along = the change of the distance along the ray
@@ -306,13 +343,10 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     def field(displacement):
         return np.einsum("ij,ij->i", displacement[known], along)
 
-    step = first_step(original, faces) if step is None else step
-    if _explained(measured, [field(step)]) < GATE_SHARE:
-        return unchanged
     walks = _walks(walks, original, faces)
     columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
     columns += [along[:, axis] for axis in range(3)]  # translation
-    columns += [field(change) for change in _smoothings(walks, original)]
+    columns += _smoothing_columns(walks, original, field)
     design = np.stack(columns, axis=1)
     coefficients, *_ = np.linalg.lstsq(design, measured, rcond=None)
     residual = measured - design @ coefficients
@@ -322,3 +356,10 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     out = deviation.copy()
     out[known] = residual
     return RayCancellation(out, True, explained)
+
+
+def _ray_field(displacement, rays, normals):
+    """The change of the distance along each ray that a displacement of the surface makes,
+    ``(d . normal) / (ray . normal)`` (the arithmetic of ``cancel_along_rays``'s fields)."""
+    along = normals / np.einsum("ij,ij->i", rays, normals)[:, None]
+    return np.einsum("ij,ij->i", displacement, along)
