@@ -115,6 +115,16 @@ def test_prebuilt_basis_gives_the_same_coefficients():
         np.testing.assert_array_equal(got, want)
 
 
+def every_result(knots, values, order, runs=False):
+    """Every operator of three levels for packed sequences, the coefficients, the synthesis and
+    a detail synthesis (and, with ``runs``, how many runs of Oslo pairs the first level has)."""
+    b = bnbw.Bases(knots, order, 3)
+    coeffs = b.analyze(values)
+    steps = [(s.p_entries, s.p_first, s.q_entries, s.p_cholesky, s.q_cholesky) for s in b._levels]
+    out = (steps, coeffs, b.synthesize(coeffs), b.synthesize_detail(coeffs[1]))
+    return out + (len(b._levels[0].p_runs),) if runs else out
+
+
 @pytest.mark.parametrize("order", [2, 3, 4, 5, 6])
 def test_results_do_not_depend_on_the_block_size_or_on_the_batching(order, monkeypatch):
     """The operators are built in blocks of rows, windows and columns, and sequences are packed
@@ -124,16 +134,9 @@ def test_results_do_not_depend_on_the_block_size_or_on_the_batching(order, monke
     parts.append(np.sort(rng.integers(0, 40, 300).astype(float)))  # ties
     knots = [bnbw.hartley_judd(p, order) for p in parts]
     values = np.concatenate(parts)
-
-    def everything():
-        b = bnbw.Bases(knots, order, 3)
-        coeffs = b.analyze(values)
-        steps = [(s.p_entries, s.p_first, s.q_entries, s.p_cholesky, s.q_cholesky) for s in b._levels]
-        return steps, coeffs, b.synthesize(coeffs), b.synthesize_detail(coeffs[1])
-
-    reference = everything()
+    reference = every_result(knots, values, order)
     monkeypatch.setattr(bnbw, "BLOCK", 7)  # many blocks, some of them straddling sequences
-    for got, want in zip(arrays_of(everything()), arrays_of(reference)):
+    for got, want in zip(arrays_of(every_result(knots, values, order)), arrays_of(reference)):
         np.testing.assert_array_equal(got, want)
     alone = [bnbw.analyze(p, k, order, 3) for p, k in zip(parts, knots)]
     for level in range(4):
@@ -175,10 +178,7 @@ def test_shortcuts_of_the_oslo_runs_change_no_bit(order, monkeypatch):
     values = np.concatenate(parts)
 
     def everything():
-        b = bnbw.Bases(knots, order, 3)
-        coeffs = b.analyze(values)
-        steps = [(s.p_entries, s.p_first, s.q_entries, s.p_cholesky, s.q_cholesky) for s in b._levels]
-        return steps, coeffs, b.synthesize(coeffs), b.synthesize_detail(coeffs[1]), len(b._levels[0].p_runs)
+        return every_result(knots, values, order, runs=True)
 
     monkeypatch.setattr(bnbw, "BLOCK", 64)  # every sequence has runs of pairs
     with_runs = everything()
