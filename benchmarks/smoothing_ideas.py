@@ -1,6 +1,7 @@
 """Ideas for smoothing the detector does not model, measured against MeshLab's filters (issue 15).
 
-Run: python benchmarks/smoothing_ideas.py --idea {none,nonlazy,regions} [--mesh bunny.obj]
+Run: python benchmarks/smoothing_ideas.py --idea {none,nonlazy,regions,adaptive} [--mesh bunny.obj]
+     [--window 32] [--key k]
      [--attacks "meshlab_laplacian:10;meshlab_twostep:1;smooth:50"]
 
 Each idea replaces or extends the detector's vertex smoothing fit (``meshmark.smoothing``) for
@@ -12,7 +13,10 @@ the unmarked original, attacked the same way, is the control. Ideas:
   cotangent walks ``P`` (MeshLab's Laplacian moves each vertex fully to its neighbours' mean,
   whose high-frequency modes oscillate under ``P`` and are damped by the lazy walks);
 - ``regions``: the fit (all templates) made again per angular cell about the centroid (5 x 10
-  cells), so that a smoother whose strength varies over the surface can be followed.
+  cells), so that a smoother whose strength varies over the surface can be followed;
+- ``adaptive``: after a smoothing fit, each slot weighted by the inverse of the local variance
+  of the details over ``--window`` slots on either side (``resample.noise_weights``), since
+  what the fit leaves varies strongly over the surface.
 """
 from __future__ import annotations
 
@@ -75,27 +79,32 @@ def use_regions(rows=5, cols=10):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--idea", choices=("none", "nonlazy", "regions"), default="none")
+    parser.add_argument("--idea", choices=("none", "nonlazy", "regions", "adaptive"), default="none")
+    parser.add_argument("--window", default="32", help="adaptive: half-widths, comma-separated")
+    parser.add_argument("--key", default="k")
     parser.add_argument("--mesh", default="bunny.obj")
     parser.add_argument("--mesh-dir", default="../shared/meshes")
     parser.add_argument("--attacks", default="meshlab_laplacian:10;meshlab_laplacian:10,cotangent=false;"
                                               "meshlab_twostep:1;smooth:50")
     args = parser.parse_args(argv)
-    {"none": lambda: None, "nonlazy": use_nonlazy, "regions": use_regions}[args.idea]()
+    {"none": lambda: None, "nonlazy": use_nonlazy, "regions": use_regions, "adaptive": lambda: None}[args.idea]()
+    windows = [int(w) for w in args.window.split(",")] if args.idea == "adaptive" else [0]
     original = io.load_mesh(f"{args.mesh_dir}/{args.mesh}")
     bits = 64 if len(original.vertices) > 12_000 else 16
-    marked = api.embed_within_mrms(original, "k", 1e-4, bits=bits)
+    marked = api.embed_within_mrms(original, args.key, 1e-4, bits=bits)
     print(f"| idea | mesh | attack | BER | p | detected | control detected | share explained |")
     print("|---|---|---|---:|---:|---|---|---|")
     for spec in args.attacks.split(";"):
         v, f = attacks.apply(spec, marked.vertices, original.faces, seed=0)
-        report = meshmark.detect((v, f), original, "k", record=marked.record)
         cv, cf = attacks.apply(spec, original.vertices, original.faces, seed=0)
-        control = meshmark.detect((cv, cf), original, "k", record=marked.record)
-        shares = ", ".join(f"{k} {v:.2f}" for k, v in (report.evidence.get("smoothing_cancelled") or {}).items())
-        print(f"| {args.idea} | {args.mesh} | `{spec}` | {report.ber:.3f} | {report.p_false_positive:.1e} | "
-              f"{report.detected} | {control.detected} | {shares} |", flush=True)
-
+        for window in windows:  # the attack once, read with each window
+            detector = resample.DetectorOptions(noise_window=window)
+            report = meshmark.detect((v, f), original, args.key, record=marked.record, detector=detector)
+            control = meshmark.detect((cv, cf), original, args.key, record=marked.record, detector=detector)
+            shares = ", ".join(f"{k} {v:.2f}" for k, v in (report.evidence.get("smoothing_cancelled") or {}).items())
+            idea = f"{args.idea} {window}" if args.idea == "adaptive" else args.idea
+            print(f"| {idea} | {args.mesh} | `{spec}` | {report.ber:.3f} | {report.p_false_positive:.1e} | "
+                  f"{report.detected} | {control.detected} | {shares} |", flush=True)
 
 if __name__ == "__main__":
     main()

@@ -46,11 +46,16 @@ class DetectorOptions:
     cosine_weight_power : float
         Evidence weight ``|cos(ray, normal)| ** p``; 2 is the inverse of the noise variance
         along the ray (the matched filter), 0 weights every vertex alike.
+    noise_window : int
+        When a smoothing fit was taken out, weight each slot by the inverse of the local
+        variance of the details, over this many slots on either side in its section (the slot
+        itself left out; :func:`noise_weights`); 0 leaves the slots unweighted.
     """
 
     cancel_on_vertices: bool = True
     cancel_along_rays: bool = True
     cosine_weight_power: float = 2
+    noise_window: int = 0
 
 
 @dataclass
@@ -179,13 +184,76 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     # weighting each vertex by cos^2, the inverse of its noise variance, is the matched filter.
     weight = np.abs(np.einsum("ij,ij->i", rays, normals)) ** options.cosine_weight_power
     change = np.where(evidence, deviation * weight / np.mean(weight[evidence]) if evidence.any() else 0.0, 0.0)
+    details = layout.details(change)
+    if cancelled and options.noise_window > 0:
+        details = details * noise_weights(details, layout.slot_bounds, options.noise_window)
     return Resampled(
         deviation=deviation,
         readable=readable,
         valid=valid,
         gone=readable & ~np.isfinite(deviation),
-        details=layout.details(change),
+        details=details,
         timing={"smoothing": smoothed - readable_done,
                 "resample": readable_done - started + time.perf_counter() - smoothed},
         cancelled=cancelled,
     )
+
+
+def noise_weights(details, slot_bounds, half_width, floor=1e-3):
+    """Inverse-variance weight of each slot, the variance estimated from its neighbours.
+
+    What a smoothing fit leaves of an operator it does not model is far larger where the
+    smoother moved the surface most (curved parts) than on flat ones, so the details' noise
+    level varies strongly from slot to slot; the matched filter for such noise divides each
+    slot by its variance. The variance of slot ``j`` is the mean square of the details of the
+    slots ``j - half_width .. j + half_width`` of its own section (slots of a section lie in
+    ascending norm, so neighbours are close on the surface), ``j`` itself left out: a weight made
+    from a slot's own value would favour slots whose noise happens to cancel the mark.
+
+    The weights use the details only, never the key, so under the null hypothesis every
+    evidence term is still a key-drawn fair sign times a magnitude that does not depend on the
+    key, and the sign-flip bound (``statistics.sign_flip_bound``) stays exact.
+
+    Parameters
+    ----------
+    details : ndarray (slots,)
+        The level-L details, pooled over sections.
+    slot_bounds : ndarray (sections + 1,) int
+        Where each section's slots start and end.
+    half_width : int
+        Neighbours on either side.
+    floor : float
+        Share of the median variance added to every variance, so that a slot amid zero details
+        (nothing read there) gets no unbounded weight.
+
+    Returns
+    -------
+    ndarray (slots,)
+        Positive weights with mean 1.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> details = np.array([1.0, -1.0, 1.0, 10.0, -10.0, 10.0])
+    >>> w = noise_weights(details, np.array([0, 3, 6]), 1)
+    >>> bool(w[0] > 50 * w[3])
+    True
+    """
+    details = np.asarray(details, dtype=float)
+    n = len(details)
+    if n == 0:
+        return np.ones(0)
+    section = np.repeat(np.arange(len(slot_bounds) - 1), np.diff(slot_bounds))
+    start, stop = slot_bounds[section], slot_bounds[section + 1]
+    index = np.arange(n)
+    low, high = np.maximum(index - half_width, start), np.minimum(index + half_width + 1, stop)
+    sums = np.concatenate([[0.0], np.cumsum(details**2)])
+    count = high - low - 1
+    variance = np.where(count > 0, (sums[high] - sums[low] - details**2) / np.maximum(count, 1), np.nan)
+    known = np.isfinite(variance)
+    typical = float(np.median(variance[known])) if known.any() else 0.0
+    if not typical > 0:
+        return np.ones(n)
+    variance = np.where(known, variance, typical)  # a section of one slot: the typical level
+    weight = 1.0 / (np.maximum(variance, 0.0) + floor * typical)
+    return weight / weight.mean()
