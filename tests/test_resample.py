@@ -5,7 +5,10 @@ import pytest
 from meshmark.demo import demo_mesh
 from meshmark.geometry import boundary_vertices
 from meshmark.layout import Layout
-from meshmark.resample import DetectorOptions, readable_vertices, resample
+from meshmark import attacks, statistics
+from meshmark.keys import Key
+from meshmark.modulation import slot_assignment
+from meshmark.resample import DetectorOptions, noise_weights, readable_vertices, resample
 
 PEAK = 1e-3  # the watermark's largest displacement / diagonal, as a record would say
 RAW = DetectorOptions(cancel_on_vertices=False, cancel_along_rays=False)
@@ -56,6 +59,51 @@ def test_a_suspect_moved_radially_by_a_constant_deviates_by_that_constant(blob, 
 def test_detector_options_default_to_every_stage_on_with_cos_squared_weights():
     options = DetectorOptions()
     assert (options.cancel_on_vertices, options.cancel_along_rays, options.cosine_weight_power) == (True, True, 2)
+    assert options.noise_window == 32
+
+
+def test_noise_weights_leave_the_slot_itself_out_and_stay_inside_its_section():
+    details = np.array([1.0, 2.0, 3.0, 100.0, 100.0])
+    bounds = np.array([0, 3, 5])
+    weights = noise_weights(details, bounds, 1, floor=0.0)
+    # Slot 0 sees only slot 1, slot 1 slots 0 and 2, slot 3 only slot 4: never itself, never
+    # across the section boundary.
+    expected = 1.0 / np.array([4.0, 5.0, 4.0, 1e4, 1e4])
+    np.testing.assert_allclose(weights, expected / expected.mean())
+    changed = details.copy()
+    changed[1] = -50.0  # a slot's own value does not move its weight
+    moved = noise_weights(changed, bounds, 1, floor=0.0)
+    assert moved[1] / moved[3] == pytest.approx(weights[1] / weights[3])
+    np.testing.assert_array_equal(noise_weights(np.zeros(4), np.array([0, 4]), 2), 1.0)
+
+
+def test_noise_weights_raise_the_evidence_of_a_mark_under_heteroscedastic_noise():
+    rng = np.random.default_rng(1)
+    n = 4000
+    signs = rng.choice([-1.0, 1.0], n)
+    level = np.where((np.arange(n) // 200) % 2 == 0, 0.5, 10.0)  # quiet and loud runs of slots
+    details = 0.3 * signs + rng.normal(0, 1, n) * level
+    plain = statistics.sign_flip_bound(details * signs)[0]
+    weighted = statistics.sign_flip_bound(details * noise_weights(details, np.array([0, n]), 32) * signs)[0]
+    assert weighted > 2 * plain and weighted > 10
+
+
+def test_noise_weights_keep_the_sign_flip_bound_on_an_unmarked_smoothed_copy(blob):
+    """MeshLab's cotangent Laplacian (10 steps, which the fit does not model) on the unmarked
+    blob, read with 600 keys: the weights are active (a smoothing fit was taken out) and the
+    share of keys with p <= alpha stays within sampling error of alpha or below."""
+    vertices, faces, layout = blob
+    smoothed, _ = attacks.apply("meshlab_laplacian:10", vertices, faces, seed=0)
+    sample = resample(smoothed, faces, layout, PEAK)
+    assert sample.cancelled
+    p_values = []
+    for i in range(600):
+        bit_of_slot, chips = slot_assignment(Key.from_passphrase(f"null key {i}"), layout.n_slots, 16)
+        expected = np.random.default_rng(i).integers(0, 2, 16) * 2.0 - 1.0
+        p_values.append(statistics.sign_flip_bound(sample.details * chips * expected[bit_of_slot])[1])
+    p_values = np.array(p_values)
+    for alpha in (0.01, 0.05, 0.2):
+        assert (p_values <= alpha).mean() <= alpha + 3 * np.sqrt(alpha * (1 - alpha) / len(p_values))
 
 
 def test_the_cosine_weight_changes_the_details_of_a_noisy_suspect_but_not_the_masks(blob):

@@ -49,13 +49,15 @@ class DetectorOptions:
     noise_window : int
         When a smoothing fit was taken out, weight each slot by the inverse of the local
         variance of the details, over this many slots on either side in its section (the slot
-        itself left out; :func:`noise_weights`); 0 leaves the slots unweighted.
+        itself left out; :func:`noise_weights`); 0 leaves the slots unweighted. 32 took
+        MeshLab's cotangent Laplacian (10 steps) on bunny from p 2e-5 to 2e-11 and on horse from
+        BER 0.141 to 0.047 (``benchmarks/smoothing_ideas.py --idea adaptive``).
     """
 
     cancel_on_vertices: bool = True
     cancel_along_rays: bool = True
     cosine_weight_power: float = 2
-    noise_window: int = 0
+    noise_window: int = 32
 
 
 @dataclass
