@@ -6,7 +6,7 @@ import trimesh
 
 import meshmark
 from meshmark import attacks
-from meshmark.smoothing import cancel_smoothing, cotangent, umbrella
+from meshmark.smoothing import cancel_along_rays, cancel_smoothing, cotangent, umbrella
 
 KEY = "smoothing tests key"
 
@@ -82,3 +82,45 @@ def test_a_copy_smoothed_with_its_seams_open_still_decodes(bumpy):
     report = meshmark.detect(smoothed, seamed, KEY, record=marked.record)
     assert report.detected and report.ber <= 0.05
     assert report.evidence["smoothing_cancelled"]["file vertices"] > 0.5
+
+
+def test_the_reweighted_fit_follows_the_quiet_parts_that_a_strong_local_change_spoils(bumpy):
+    """A smoothing the family spans, plus a much larger change on one cap that it does not: the
+    first fit bends towards the cap; the reweighted one leaves far less on the rest."""
+    vertices, faces = bumpy
+    walk = umbrella(len(vertices), faces)
+    smoothed = vertices.copy()
+    for _ in range(20):
+        smoothed = smoothed + 0.1 * (walk @ smoothed - smoothed)
+    cap = vertices[:, 2] > 0.8
+    smoothed[cap] += 0.05 * np.sin(40 * vertices[cap, :1]) * vertices[cap]
+    quiet = vertices[:, 2] < 0.6
+    left = {}
+    for reweight in (False, True):
+        fit = cancel_smoothing(smoothed, vertices, faces, reweight=reweight)
+        assert fit.applied
+        left[reweight] = np.sqrt(np.mean(np.sum((fit.vertices - vertices)[quiet] ** 2, axis=1)))
+    assert left[True] < 0.5 * left[False]
+
+
+def test_the_reweighted_fit_along_rays_follows_the_quiet_parts_too(bumpy):
+    vertices, faces = bumpy
+    walk = umbrella(len(vertices), faces)
+    smoothed = vertices.copy()
+    for _ in range(20):
+        smoothed = smoothed + 0.1 * (walk @ smoothed - smoothed)
+    centre = vertices.mean(axis=0)
+    rays = (vertices - centre) / np.linalg.norm(vertices - centre, axis=1)[:, None]
+    normals = trimesh.Trimesh(vertices, faces, process=False).vertex_normals
+    along = normals / np.einsum("ij,ij->i", rays, normals)[:, None]
+    deviation = np.einsum("ij,ij->i", smoothed - vertices, along)
+    cap = vertices[:, 2] > 0.8
+    deviation[cap] += 0.05 * np.sin(40 * vertices[cap, 0])
+    quiet = vertices[:, 2] < 0.6
+    known = np.abs(np.einsum("ij,ij->i", rays, normals)) > 0.25
+    left = {}
+    for reweight in (False, True):
+        fit = cancel_along_rays(deviation, known, vertices, faces, rays, normals, reweight=reweight)
+        assert fit.applied
+        left[reweight] = np.sqrt(np.mean(fit.deviation[quiet & known] ** 2))
+    assert left[True] < 0.5 * left[False]

@@ -38,6 +38,11 @@ MIN_EXPLAINED = 0.1
 ROUNDING = 1e-12
 # The least-squares fit needs no more rows than this many vertices (a deterministic stride).
 FIT_VERTICES = 200_000
+# The fit is made a second time with each row weighted by the inverse of the first fit's local
+# squared residual: its mean over this many steps of the lazy uniform walk, plus this share of
+# its median (so that a spot the first fit met exactly gets no unbounded weight).
+REWEIGHT_STEPS = 8
+REWEIGHT_FLOOR = 0.01
 
 
 def umbrella(n, faces):
@@ -112,7 +117,7 @@ def lazy_walks(vertices, faces):
     return [_lazy(umbrella(len(vertices), faces)), _lazy(cotangent(vertices, faces))]
 
 
-def cancel_smoothing(suspect, original, faces, walks=None, step=None):
+def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=True):
     """Take the smoothing of the original out of a suspect that shares its connectivity.
 
     Parameters
@@ -127,6 +132,9 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None):
         smoothed (building them costs about a second per million vertices).
     step : (n, 3) float array, optional
         :func:`first_step` of the original, when already computed.
+    reweight : bool
+        Fit a second time with each vertex weighted by the inverse of the first fit's local
+        squared residual (:data:`REWEIGHT_STEPS`).
 
     Returns
     -------
@@ -165,16 +173,47 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None):
     rows = np.arange(0, len(original), max(1, -(-len(original) // FIT_VERTICES)))
     columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis) for axis in range(3)]
     design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
-    coefficients, *_ = np.linalg.lstsq(design, suspect[rows].ravel(), rcond=None)
-    # fit - original, on every vertex
-    change = (coefficients[0] - 1.0) * original + coefficients[-3:]
-    for weight, template in zip(coefficients[1:-3], templates):
-        change += weight * template
-    residual = deviation - change
+    target = suspect[rows].ravel()
+    coefficients, *_ = np.linalg.lstsq(design, target, rcond=None)
+    residual = deviation - _vertex_change(coefficients, original, templates)
     explained = 1.0 - float(np.sum(residual**2)) / total
     if explained < MIN_EXPLAINED:
         return Cancellation(suspect, False, explained)
-    return Cancellation(original + residual, True, explained)
+    if not reweight:
+        return Cancellation(original + residual, True, explained)
+    # An operator outside the family leaves far more where it moved the surface most (curved
+    # parts): fitted again with those rows weighted down, the fit follows the flat parts, where
+    # the mark is left, instead of spending itself on the curved ones.
+    level = _local_level(np.sum(residual**2, axis=1), np.ones(len(original), dtype=bool), walks[0])
+    root = _row_weights(np.repeat(level[rows], 3))
+    coefficients, *_ = np.linalg.lstsq(design * root[:, None], target * root, rcond=None)
+    residual = deviation - _vertex_change(coefficients, original, templates)
+    return Cancellation(original + residual, True, 1.0 - float(np.sum(residual**2)) / total)
+
+
+def _vertex_change(coefficients, original, templates):
+    """The fit minus the original, on every vertex, for the columns of :func:`cancel_smoothing`."""
+    change = (coefficients[0] - 1.0) * original + coefficients[-3:]
+    for weight, template in zip(coefficients[1:-3], templates):
+        change += weight * template
+    return change
+
+
+def _local_level(values, known, walk, steps=REWEIGHT_STEPS):
+    """The mean of ``values`` over the ``known`` vertices near each vertex (``steps`` of the
+    averaging operator ``walk``); 0 where no known vertex is near."""
+    total, count = np.where(known, values, 0.0), known.astype(float)
+    for _ in range(steps):
+        total, count = walk @ total, walk @ count
+    return np.where(count > 0, total / np.where(count > 0, count, 1.0), 0.0)
+
+
+def _row_weights(level, floor=REWEIGHT_FLOOR):
+    """Square roots of the least-squares row weights for rows of local squared residual ``level``."""
+    typical = float(np.median(level))
+    if not typical > 0:
+        return np.ones(len(level))
+    return 1.0 / np.sqrt(level + floor * typical)
 
 
 def first_step(vertices, faces, max_vertices=GATE_VERTICES):
@@ -262,7 +301,7 @@ class RayCancellation:
     explained: float
 
 
-def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None):
+def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None, reweight=True):
     """Take the smoothing of the original out of deviations measured along rays.
 
     Works for any suspect, whatever its connectivity: the fit is made on what detection
@@ -287,6 +326,9 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
         smoothed (building them costs about a second per million vertices).
     step : (n, 3) float array, optional
         :func:`first_step` of the original, when already computed.
+    reweight : bool
+        Fit a second time with each ray weighted by the inverse of the first fit's local
+        squared residual, as :func:`cancel_smoothing` does.
 
     Returns
     -------
@@ -319,6 +361,16 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     explained = 1.0 - float(residual @ residual) / total
     if explained < MIN_EXPLAINED:
         return RayCancellation(deviation, False, explained)
+    if not reweight:
+        out = deviation.copy()
+        out[known] = residual
+        return RayCancellation(out, True, explained)
+    # Fitted again with the rows weighted down where the first fit left most (as on the vertices).
+    squared = np.zeros(len(original))
+    squared[known] = residual**2
+    root = _row_weights(_local_level(squared, known, walks[0])[known])
+    coefficients, *_ = np.linalg.lstsq(design * root[:, None], measured * root, rcond=None)
+    residual = measured - design @ coefficients
     out = deviation.copy()
     out[known] = residual
-    return RayCancellation(out, True, explained)
+    return RayCancellation(out, True, 1.0 - float(residual @ residual) / total)
