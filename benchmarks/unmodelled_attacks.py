@@ -50,6 +50,8 @@ GROUPS = {
         "isosurface:64", "isosurface:128", "isosurface:256",
         "poisson:depth=8", "poisson:depth=9", "poisson:depth=10",
     ],
+    # Issue 15's smoothing target: the MeshLab rows the detector does not model.
+    "issue15": ["meshlab_laplacian:10", "meshlab_twostep:1", "meshlab_twostep:3"],
     # MeshLab's isotropic remeshing at 0.5 % of the diagonal: about 5 minutes per row on bunny.
     "remesh": ["remesh:0.005"],
 }

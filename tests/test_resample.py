@@ -59,7 +59,7 @@ def test_a_suspect_moved_radially_by_a_constant_deviates_by_that_constant(blob, 
 def test_detector_options_default_to_every_stage_on_with_cos_squared_weights():
     options = DetectorOptions()
     assert (options.cancel_on_vertices, options.cancel_along_rays, options.cosine_weight_power) == (True, True, 2)
-    assert options.noise_window == 32
+    assert options.noise_window == 16
 
 
 def test_noise_weights_leave_the_slot_itself_out_and_stay_inside_its_section():
@@ -81,11 +81,11 @@ def test_noise_weights_raise_the_evidence_of_a_mark_under_heteroscedastic_noise(
     rng = np.random.default_rng(1)
     n = 4000
     signs = rng.choice([-1.0, 1.0], n)
-    level = np.where((np.arange(n) // 200) % 2 == 0, 0.5, 10.0)  # quiet and loud runs of slots
+    level = np.where((np.arange(n) // 200) % 5 == 0, 10.0, 0.5)  # loud runs of slots amid quiet ones
     details = 0.3 * signs + rng.normal(0, 1, n) * level
     plain = statistics.sign_flip_bound(details * signs)[0]
-    weighted = statistics.sign_flip_bound(details * noise_weights(details, np.array([0, n]), 32) * signs)[0]
-    assert weighted > 2 * plain and weighted > 10
+    weighted = statistics.sign_flip_bound(details * noise_weights(details, np.array([0, n]), 16) * signs)[0]
+    assert weighted > 3 * plain and weighted > 10
 
 
 def test_noise_weights_keep_the_sign_flip_bound_on_an_unmarked_smoothed_copy(blob):

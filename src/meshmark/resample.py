@@ -49,15 +49,16 @@ class DetectorOptions:
     noise_window : int
         When a smoothing fit was taken out, weight each slot by the inverse of the local
         variance of the details, over this many slots on either side in its section (the slot
-        itself left out; :func:`noise_weights`); 0 leaves the slots unweighted. 32 took
-        MeshLab's cotangent Laplacian (10 steps) on bunny from p 2e-5 to 2e-11 and on horse from
-        BER 0.141 to 0.047 (``benchmarks/smoothing_ideas.py --idea adaptive``).
+        itself left out; :func:`noise_weights`); 0 leaves the slots unweighted. With 16 the
+        slot bound of MeshLab's cotangent Laplacian (10 steps) went from 1e-5 to 1e-14 on bunny
+        and from 1e-22 to 1e-71 on horse, and no smoothing the fit models lost more than 3 % of
+        its log10 p (``docs/scheme.md``, "Which operators the detector models").
     """
 
     cancel_on_vertices: bool = True
     cancel_along_rays: bool = True
     cosine_weight_power: float = 2
-    noise_window: int = 32
+    noise_window: int = 16
 
 
 @dataclass
@@ -201,7 +202,7 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     )
 
 
-def noise_weights(details, slot_bounds, half_width, floor=1e-3):
+def noise_weights(details, slot_bounds, half_width, floor=1.0):
     """Inverse-variance weight of each slot, the variance estimated from its neighbours.
 
     What a smoothing fit leaves of an operator it does not model is far larger where the
@@ -225,8 +226,11 @@ def noise_weights(details, slot_bounds, half_width, floor=1e-3):
     half_width : int
         Neighbours on either side.
     floor : float
-        Share of the median variance added to every variance, so that a slot amid zero details
-        (nothing read there) gets no unbounded weight.
+        Share of the median variance added to every variance. The variance is that of the
+        details, mark included, and where a smoother left little of the original's change it
+        also left little of the mark: weights that grow without bound there would favour slots
+        that carry nothing (at 1e-3 the modelled smoothings lost up to half their log10 p; at 1
+        none lost more than 3 %).
 
     Returns
     -------
@@ -238,7 +242,7 @@ def noise_weights(details, slot_bounds, half_width, floor=1e-3):
     >>> import numpy as np
     >>> details = np.array([1.0, -1.0, 1.0, 10.0, -10.0, 10.0])
     >>> w = noise_weights(details, np.array([0, 3, 6]), 1)
-    >>> bool(w[0] > 50 * w[3])
+    >>> bool(w[0] > 2 * w[3])
     True
     """
     details = np.asarray(details, dtype=float)
