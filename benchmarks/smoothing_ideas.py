@@ -16,7 +16,9 @@ the unmarked original, attacked the same way, is the control. Ideas:
   cells), so that a smoother whose strength varies over the surface can be followed;
 - ``irls``: the fits (on the vertices and along the rays) made again, weighted by the inverse of
   the first fit's local squared residual (8 steps of the uniform walk), so that the curved parts
-  the smoother moved most do not decide the fit of the flat ones; read with ``--window`` too;
+  the smoother moved most do not decide the fit of the flat ones; read with ``--window`` too.
+  This is how the reweighting was first measured; ``smoothing.py`` now ships it (on the fit's own
+  rows), so today this idea adds one more reweighted fit, on every vertex, on top of it;
 - ``adaptive``: after a smoothing fit, each slot weighted by the inverse of the local variance
   of the details over ``--window`` slots on either side (``resample.noise_weights``), since
   what the fit leaves varies strongly over the surface.
