@@ -5,7 +5,8 @@ This is the key-independent half of non-blind detection: resample once, then dec
 many keys as wanted. On the way it decides which vertices can give evidence at all
 (:func:`readable_vertices`), takes out what the original's own smoothings explain (the
 detector's fits, ``smoothing.py``), rejects hits on other sheets of the surface, and weights
-each vertex as the matched filter for noise wants.
+each vertex as the matched filter for noise wants (and, after a smoothing fit, each slot by the
+inverse of its neighbours' detail variance, :func:`noise_weights`).
 
 The detector's stages are switched by :class:`DetectorOptions`, whose defaults are the detector
 as shipped; ``benchmarks/detector_ablation.py`` measures each stage by turning it off.
@@ -69,7 +70,9 @@ class Resampled:
     readable: np.ndarray  # vertices that can be read on any close copy
     valid: np.ndarray  # readable vertices whose hit is believable
     gone: np.ndarray  # readable vertices whose ray meets no suspect surface
-    details: np.ndarray  # level-L details of the weighted believable deviations, pooled over sections
+    # Level-L details of the weighted believable deviations, pooled over sections (and slot-weighted
+    # after a smoothing fit).
+    details: np.ndarray
     timing: dict
     # Share of the suspect's change that fitted smoothings of the original explained and that
     # was taken out, by stage ("vertices", "rays"); empty when nothing was.

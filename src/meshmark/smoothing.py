@@ -10,11 +10,11 @@ compute ``p(M) original`` for many filters, fit the suspect by a combination of 
 the fit: what is left is ``p(M) watermark`` plus a small fitting error.
 
 The fit uses powers of two lazy random walks (uniform and cotangent weights), which span the
-polynomial filters of both weightings up to a high degree. It is made twice: the second time each
-vertex weighs by the inverse of what the first fit left near it, so that where a smoother outside
-the family moved the surface most (curved parts) does not decide the fit of the flat parts. It uses only the original and the
-suspect, never the key, so it changes no false-positive probability: the chips stay independent
-of whatever the fit leaves.
+polynomial filters of both weightings up to a high degree. It is made twice: the second time
+each vertex weighs by the inverse of what the first fit left near it, so that where a smoother
+outside the family moved the surface most (curved parts) does not decide the fit of the flat
+parts. It uses only the original and the suspect, never the key, so it changes no false-positive
+probability: the chips stay independent of whatever the fit leaves.
 """
 from __future__ import annotations
 
