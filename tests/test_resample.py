@@ -90,12 +90,12 @@ def test_noise_weights_raise_the_evidence_of_a_mark_under_heteroscedastic_noise(
 
 def test_noise_weights_keep_the_sign_flip_bound_on_an_unmarked_smoothed_copy(blob):
     """MeshLab's cotangent Laplacian (10 steps, which the fit does not model) on the unmarked
-    blob, read with 600 keys: the weights are active (a smoothing fit was taken out) and the
+    blob, read with 600 keys: the weights are active (a fit on the vertices was taken out) and the
     share of keys with p <= alpha stays within sampling error of alpha or below."""
     vertices, faces, layout = blob
     smoothed, _ = attacks.apply("meshlab_laplacian:10", vertices, faces, seed=0)
     sample = resample(smoothed, faces, layout, PEAK)
-    assert sample.cancelled
+    assert "vertices" in sample.cancelled  # a fit on the vertices: the weights are on
     p_values = []
     for i in range(600):
         bit_of_slot, chips = slot_assignment(Key.from_passphrase(f"null key {i}"), layout.n_slots, 16)

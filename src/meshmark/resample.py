@@ -48,7 +48,7 @@ class DetectorOptions:
         Evidence weight ``|cos(ray, normal)| ** p``; 2 is the inverse of the noise variance
         along the ray (the matched filter), 0 weights every vertex alike.
     noise_window : int
-        When a smoothing fit was taken out, weight each slot by the inverse of the local
+        When a smoothing fit was taken out on the vertices, weight each slot by the inverse of the local
         variance of the details, over this many slots on either side in its section (the slot
         itself left out; :func:`noise_weights`); 0 leaves the slots unweighted. With 16 the
         slot bound of MeshLab's cotangent Laplacian (10 steps) went from 1e-5 to 1e-14 on bunny
@@ -191,7 +191,10 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     weight = np.abs(np.einsum("ij,ij->i", rays, normals)) ** options.cosine_weight_power
     change = np.where(evidence, deviation * weight / np.mean(weight[evidence]) if evidence.any() else 0.0, 0.0)
     details = layout.details(change)
-    if cancelled and options.noise_window > 0:
+    # Only after a fit on the vertices (a smoother that kept the connectivity): on copies only the
+    # fit along the rays took out (crop with noise, simplification) the weights cost evidence
+    # (dragon_10k, crop 70 % + noise 0.3 %: correlation 0.8 -> 0.68, `tests/bench/test_targets.py`).
+    if "vertices" in cancelled and options.noise_window > 0:
         details = details * noise_weights(details, layout.slot_bounds, options.noise_window)
     return Resampled(
         deviation=deviation,
@@ -212,8 +215,9 @@ def noise_weights(details, slot_bounds, half_width, floor=1.0):
     smoother moved the surface most (curved parts) than on flat ones, so the details' noise
     level varies strongly from slot to slot; the matched filter for such noise divides each
     slot by its variance. The variance of slot ``j`` is the mean square of the details of the
-    slots ``j - half_width .. j + half_width`` of its own section (slots of a section lie in
-    ascending norm, so neighbours are close on the surface), ``j`` itself left out: a weight made
+    slots ``j - half_width .. j + half_width`` of its own section that were read (non-zero
+    details; slots of a section lie in ascending norm, so neighbours are close on the surface),
+    ``j`` itself left out: a weight made
     from a slot's own value would favour slots whose noise happens to cancel the mark.
 
     The weights use the details only, never the key, so under the null hypothesis every
@@ -256,13 +260,17 @@ def noise_weights(details, slot_bounds, half_width, floor=1.0):
     start, stop = slot_bounds[section], slot_bounds[section + 1]
     index = np.arange(n)
     low, high = np.maximum(index - half_width, start), np.minimum(index + half_width + 1, stop)
+    # A zero detail is a slot with nothing read (cropped, unreadable), not a quiet one: only the
+    # read neighbours count, else the slots beside a cropped part would get unbounded weights.
+    read = details != 0
     sums = np.concatenate([[0.0], np.cumsum(details**2)])
-    count = high - low - 1
+    counts = np.concatenate([[0], np.cumsum(read)])
+    count = counts[high] - counts[low] - read
     variance = np.where(count > 0, (sums[high] - sums[low] - details**2) / np.maximum(count, 1), np.nan)
-    known = np.isfinite(variance)
+    known = np.isfinite(variance) & read
     typical = float(np.median(variance[known])) if known.any() else 0.0
     if not typical > 0:
         return np.ones(n)
-    variance = np.where(known, variance, typical)  # a section of one slot: the typical level
+    variance = np.where(np.isfinite(variance), variance, typical)  # no read neighbour: the typical level
     weight = 1.0 / (np.maximum(variance, 0.0) + floor * typical)
     return weight / weight.mean()
