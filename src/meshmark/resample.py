@@ -5,7 +5,8 @@ This is the key-independent half of non-blind detection: resample once, then dec
 many keys as wanted. On the way it decides which vertices can give evidence at all
 (:func:`readable_vertices`), takes out what the original's own smoothings explain (the
 detector's fits, ``smoothing.py``), rejects hits on other sheets of the surface, and weights
-each vertex as the matched filter for noise wants.
+each vertex as the matched filter for noise wants (and, after a smoothing fit, each slot by the
+inverse of its neighbours' detail variance, :func:`noise_weights`).
 
 The detector's stages are switched by :class:`DetectorOptions`, whose defaults are the detector
 as shipped; ``benchmarks/detector_ablation.py`` measures each stage by turning it off.
@@ -46,11 +47,19 @@ class DetectorOptions:
     cosine_weight_power : float
         Evidence weight ``|cos(ray, normal)| ** p``; 2 is the inverse of the noise variance
         along the ray (the matched filter), 0 weights every vertex alike.
+    noise_window : int
+        When a smoothing fit was taken out on the vertices, weight each slot by the inverse of the local
+        variance of the details, over this many slots on either side in its section (the slot
+        itself left out; :func:`noise_weights`); 0 leaves the slots unweighted. With 16 the
+        slot bound of MeshLab's cotangent Laplacian (10 steps) went from 1e-5 to 1e-14 on bunny
+        and from 1e-22 to 1e-71 on horse, and no smoothing the fit models lost more than 3 % of
+        its log10 p (``docs/scheme.md``, "Which operators the detector models").
     """
 
     cancel_on_vertices: bool = True
     cancel_along_rays: bool = True
     cosine_weight_power: float = 2
+    noise_window: int = 16
 
 
 @dataclass
@@ -61,7 +70,9 @@ class Resampled:
     readable: np.ndarray  # vertices that can be read on any close copy
     valid: np.ndarray  # readable vertices whose hit is believable
     gone: np.ndarray  # readable vertices whose ray meets no suspect surface
-    details: np.ndarray  # level-L details of the weighted believable deviations, pooled over sections
+    # Level-L details of the weighted believable deviations, pooled over sections (and slot-weighted
+    # after a smoothing fit).
+    details: np.ndarray
     timing: dict
     # Share of the suspect's change that fitted smoothings of the original explained and that
     # was taken out, by stage ("vertices", "rays"); empty when nothing was.
@@ -181,13 +192,87 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     # weighting each vertex by cos^2, the inverse of its noise variance, is the matched filter.
     weight = np.abs(np.einsum("ij,ij->i", rays, normals)) ** options.cosine_weight_power
     change = np.where(evidence, deviation * weight / np.mean(weight[evidence]) if evidence.any() else 0.0, 0.0)
+    details = layout.details(change)
+    # Only after a fit on the vertices (a smoother that kept the connectivity): on copies only the
+    # fit along the rays took out (crop with noise, simplification) the weights cost evidence
+    # (dragon_10k, crop 70 % + noise 0.3 %: correlation 0.8 -> 0.68, `tests/bench/test_targets.py`).
+    if "vertices" in cancelled and options.noise_window > 0:
+        details = details * noise_weights(details, layout.slot_bounds, options.noise_window)
     return Resampled(
         deviation=deviation,
         readable=readable,
         valid=valid,
         gone=readable & ~np.isfinite(deviation),
-        details=layout.details(change),
+        details=details,
         timing={"smoothing": smoothed - readable_done,
                 "resample": readable_done - started + time.perf_counter() - smoothed},
         cancelled=cancelled,
     )
+
+
+def noise_weights(details, slot_bounds, half_width, floor=1.0):
+    """Inverse-variance weight of each slot, the variance estimated from its neighbours.
+
+    What a smoothing fit leaves of an operator it does not model is far larger where the
+    smoother moved the surface most (curved parts) than on flat ones, so the details' noise
+    level varies strongly from slot to slot; the matched filter for such noise divides each
+    slot by its variance. The variance of slot ``j`` is the mean square of the details of the
+    slots ``j - half_width .. j + half_width`` of its own section that were read (non-zero
+    details; slots of a section lie in ascending norm, so neighbours are close on the surface),
+    ``j`` itself left out: a weight made
+    from a slot's own value would favour slots whose noise happens to cancel the mark.
+
+    The weights use the details only, never the key, so under the null hypothesis every
+    evidence term is still a key-drawn fair sign times a magnitude that does not depend on the
+    key, and the sign-flip bound (``statistics.sign_flip_bound``) stays exact.
+
+    Parameters
+    ----------
+    details : ndarray (slots,)
+        The level-L details, pooled over sections.
+    slot_bounds : ndarray (sections + 1,) int
+        Where each section's slots start and end.
+    half_width : int
+        Neighbours on either side.
+    floor : float
+        Share of the median variance added to every variance. The variance is that of the
+        details, mark included, and where a smoother left little of the original's change it
+        also left little of the mark: weights that grow without bound there would favour slots
+        that carry nothing (at 1e-3 the modelled smoothings lost up to half their log10 p; at 1
+        none lost more than 3 %).
+
+    Returns
+    -------
+    ndarray (slots,)
+        Positive weights with mean 1.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> details = np.array([1.0, -1.0, 1.0, 10.0, -10.0, 10.0])
+    >>> w = noise_weights(details, np.array([0, 3, 6]), 1)
+    >>> bool(w[0] > 2 * w[3])
+    True
+    """
+    details = np.asarray(details, dtype=float)
+    n = len(details)
+    if n == 0:
+        return np.ones(0)
+    section = np.repeat(np.arange(len(slot_bounds) - 1), np.diff(slot_bounds))
+    start, stop = slot_bounds[section], slot_bounds[section + 1]
+    index = np.arange(n)
+    low, high = np.maximum(index - half_width, start), np.minimum(index + half_width + 1, stop)
+    # A zero detail is a slot with nothing read (cropped, unreadable), not a quiet one: only the
+    # read neighbours count, else the slots beside a cropped part would get unbounded weights.
+    read = details != 0
+    sums = np.concatenate([[0.0], np.cumsum(details**2)])
+    counts = np.concatenate([[0], np.cumsum(read)])
+    count = counts[high] - counts[low] - read
+    variance = np.where(count > 0, (sums[high] - sums[low] - details**2) / np.maximum(count, 1), np.nan)
+    known = np.isfinite(variance) & read
+    typical = float(np.median(variance[known])) if known.any() else 0.0
+    if not typical > 0:
+        return np.ones(n)
+    variance = np.where(np.isfinite(variance), variance, typical)  # no read neighbour: the typical level
+    weight = 1.0 / (np.maximum(variance, 0.0) + floor * typical)
+    return weight / weight.mean()
