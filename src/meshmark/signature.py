@@ -72,7 +72,7 @@ from scipy.spatial import ConvexHull
 
 from ._threads import pool_threads
 from .errors import ParameterError
-from .geometry import bbox_diagonal, boundary_edges
+from .geometry import bbox_diagonal, boundary_edges, corners, cross, dot
 from .registry import Registry
 
 __all__ = [
@@ -228,15 +228,13 @@ def surface_points(vertices, faces, points=4096):
     """
     vertices = np.asarray(vertices, dtype=float)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    # Coordinate-major: every array below is one contiguous row per coordinate (gathering and
-    # combining (m, 3) rows is 3-5 x slower on 10^5+ faces). The cross product and norms are
-    # written out in numpy's own order of operations, so the bits are those of np.cross and
-    # np.linalg.norm on rows.
-    coordinates = np.ascontiguousarray(vertices.T)
-    a, b, c = (np.take(coordinates, corner, axis=1) for corner in np.ascontiguousarray(faces.T))
+    # Coordinate-major, as geometry's helpers are: every array below is one contiguous row per
+    # coordinate (gathering and combining (m, 3) rows is 3-5 x slower on 10^5+ faces), with the
+    # arithmetic of np.cross and np.linalg.norm, so the bits are those of the row-wise forms.
+    a, b, c = corners(vertices, faces)
     u, w = b - a, c - a
-    cross = np.stack([u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0]])
-    areas = 0.5 * np.sqrt(_squared_lengths(cross))
+    normal = cross(u, w)
+    areas = 0.5 * np.sqrt(dot(normal, normal))
     good = np.isfinite(areas) & (areas > 0)
     if not good.any():
         raise ParameterError("the mesh has no triangle of positive area: it has no surface to describe")
@@ -245,16 +243,17 @@ def surface_points(vertices, faces, points=4096):
     total = areas.sum()
     step = np.sqrt(total / points)
     # sqrt is monotonic, so the longest edge's length is the root of the largest square.
-    longest = np.sqrt(np.maximum.reduce([_squared_lengths(u), _squared_lengths(c - b), _squared_lengths(w)]))
+    longest = np.sqrt(np.maximum.reduce([dot(u, u), dot(c - b, c - b), dot(w, w)]))
     splits = np.clip(np.ceil(longest / step).astype(np.int64), 1, _MAX_SPLIT)
     single = splits == 1
     centres = (a + b + c) / 3
     centres, weights = [centres if single.all() else centres[:, single]], [areas[single]]
     for k in np.unique(splits[~single]):
         chosen = splits == k
-        u, w = _subtriangle_centroids(int(k))
+        along_b, along_c = _subtriangle_centroids(int(k))
         ca, cb, cc = a[:, chosen].T, b[:, chosen].T, c[:, chosen].T
-        pieces = ca[:, None, :] + u[None, :, None] * (cb - ca)[:, None, :] + w[None, :, None] * (cc - ca)[:, None, :]
+        pieces = (ca[:, None, :] + along_b[None, :, None] * (cb - ca)[:, None, :]
+                  + along_c[None, :, None] * (cc - ca)[:, None, :])
         centres.append(pieces.reshape(-1, 3).T)
         weights.append(np.repeat(areas[chosen] / (k * k), k * k))
     centres, weights = np.concatenate(centres, axis=1), np.concatenate(weights)
@@ -265,12 +264,6 @@ def surface_points(vertices, faces, points=4096):
     mass = np.bincount(voxel, weights)
     merged = np.stack([np.bincount(voxel, weights * row) for row in centres], axis=1) / mass[:, None]
     return merged, mass / mass.sum()
-
-
-def _squared_lengths(rows):
-    """``x*x + y*y + z*z`` of three rows, summed in that order (as np.linalg.norm sums)."""
-    x, y, z = rows
-    return x * x + y * y + z * z
 
 
 def _dense_ranks(keys, bound):

@@ -380,9 +380,7 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     probe = known & step.any(axis=1)
     if _explained(deviation[probe], [_ray_field(step[probe], rays[probe], normals[probe])], total) < GATE_SHARE:
         return unchanged
-    rays, normals = rays[known], normals[known]
-    cosine = np.einsum("ij,ij->i", rays, normals)
-    along = normals / cosine[:, None]  # d . along = the change of the distance along the ray
+    along = _along(rays[known], normals[known])
 
     def field(displacement):
         return np.einsum("ij,ij->i", displacement[known], along)
@@ -412,8 +410,12 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     return RayCancellation(out, True, 1.0 - float(residual @ residual) / total)
 
 
+def _along(rays, normals):
+    """``normal / (ray . normal)`` per vertex: ``d . along`` is the change of the distance along
+    the ray that a displacement ``d`` of the surface makes (to first order)."""
+    return normals / np.einsum("ij,ij->i", rays, normals)[:, None]
+
+
 def _ray_field(displacement, rays, normals):
-    """The change of the distance along each ray that a displacement of the surface makes,
-    ``(d . normal) / (ray . normal)`` (the arithmetic of ``cancel_along_rays``'s fields)."""
-    along = normals / np.einsum("ij,ij->i", rays, normals)[:, None]
-    return np.einsum("ij,ij->i", displacement, along)
+    """The change of the distance along each ray that a displacement of the surface makes."""
+    return np.einsum("ij,ij->i", displacement, _along(rays, normals))
