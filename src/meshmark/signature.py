@@ -817,7 +817,7 @@ def refined_distance(query, stored, spec):
     lower = np.sqrt(((centres - query) ** 2).sum(axis=1)) - radii
     # A second lower bound, where the ball's does not already rule a hull out: the distance to
     # the parts' linear span (which holds the hull). One batched QR for all such hulls leaves a
-    # few least-squares searches per original instead of a few hundred (4 x faster, the same
+    # few least-squares searches per original instead of a few hundred (the same
     # result: no hull nearer than the best is ever skipped; the margin covers the QR's rounding).
     near = np.flatnonzero(lower < best)
     if len(near):
