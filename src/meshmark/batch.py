@@ -39,7 +39,6 @@ import collections.abc
 import contextlib
 import glob
 import json
-import multiprocessing
 import os
 import tempfile
 import time
@@ -49,11 +48,12 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import io
-from ._threads import VARIABLE as POOL_THREADS_VARIABLE
+from . import io, pool
 from .errors import MeshFileError, MeshmarkError, ParameterError
 from .io.atomic import check_target
 from .keys import as_key
+from .pool import START_METHOD as DEFAULT_START_METHOD
+from .pool import THREAD_LIMIT_VARIABLES, WORKER_PRELOAD, _is_pattern, available_cores, is_catalogue
 from .record import record_path_for
 from .registry import Registry
 
@@ -85,17 +85,6 @@ TAMPER_MAP_SUFFIX = ".tamper.ply"
 REPORT_SUFFIX = ".report.html"
 REPORT_INDEX = "index.html"
 CLUSTER_INSTALL_HINT = "pip install 'meshmark[cluster]'"
-# Thread pools that read their size from the environment when the library loads.
-# How pool workers start: see ProcessExecutor.
-DEFAULT_START_METHOD = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-THREAD_LIMIT_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                          "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS",
-                          POOL_THREADS_VARIABLE)
-# What every job imports, imported once by the forkserver that the pool's workers are forked
-# from, so that no worker imports anything (a missing optional one is skipped).
-WORKER_PRELOAD = ("meshmark.api", "meshmark.schemes.bnbw", "meshmark.schemes.cho2007", "meshmark.layout",
-                  "meshmark.modulation", "meshmark.synthesis", "meshmark.resample", "meshmark.rays",
-                  "meshmark.bnbw", "trimesh", "embreex", "scipy.spatial")  # registration imports it on first use
 
 
 class CatalogueError(MeshmarkError):
@@ -122,41 +111,9 @@ class Failure:
 # --------------------------------------------------------------------------- inputs
 
 
-def available_cores() -> int:
-    """Cores this process may run on (its CPU affinity where the platform tells, else all)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
-
-
 def _is_mesh_file(path: Path) -> bool:
     # Hidden files are skipped: half-written temporaries of atomic writes start with a dot.
     return path.suffix.lower() in MESH_SUFFIXES and not path.name.startswith(".") and path.is_file()
-
-
-def _is_pattern(item) -> bool:
-    return glob.has_magic(str(item)) and not Path(item).exists()
-
-
-def is_catalogue(items, *, folders=()) -> bool:
-    """Whether a command line names a batch rather than one file.
-
-    A batch is several inputs, a folder, or a glob pattern (that is not itself a file name), or
-    a single input with one of ``folders`` (e.g. the output) an existing folder or ending in a
-    path separator.
-
-    >>> is_catalogue(["part.obj"]), is_catalogue(["a.obj", "b.obj"]), is_catalogue(["*.obj"])
-    (False, True, True)
-    >>> is_catalogue(["part.obj"], folders=["marked/"])
-    True
-    """
-    items = list(items)
-    if len(items) != 1:
-        return True
-    if Path(items[0]).is_dir() or _is_pattern(items[0]):
-        return True
-    return any(f is not None and (Path(f).is_dir() or str(f).endswith(("/", os.sep))) for f in folders)
 
 
 def expand_inputs(items) -> list[Path]:
@@ -763,10 +720,11 @@ class ProcessExecutor(Executor):
     its ``close()`` (unless already set), because those libraries read them once, when they load
     (``MESHMARK_THREADS``, :mod:`meshmark._threads`, is read at each query). Workers are forked
     from a ``forkserver`` that imported meshmark and everything a job needs (``WORKER_PRELOAD``)
-    once, and that starts when the executor is made, so that its imports overlap the caller's
-    planning (``spawn`` where there is no forkserver, e.g. Windows); never from the caller
-    itself, whose live threads (tqdm's monitor, BLAS pools, embree) can leave a forked child
-    hanging on a lock. A forkserver already started by other code keeps the environment it
+    once, and that starts when the executor is made, or earlier (the command line starts it
+    before importing the pipeline, :func:`meshmark.pool.start_early`), so that its imports
+    overlap the caller's (``spawn`` where there is no forkserver, e.g. Windows); never from the
+    caller itself, whose live threads (tqdm's monitor, BLAS pools, embree) can leave a forked
+    child hanging on a lock. A forkserver already started by other code keeps the environment it
     started with.
     """
 
@@ -779,17 +737,13 @@ class ProcessExecutor(Executor):
         self._saved_environment = None
         self._limit_threads()
         if self.start_method == "forkserver":
-            from multiprocessing import forkserver
-
-            self._context()
-            forkserver.ensure_running()  # starts the server's imports without waiting for them
+            pool.start_forkserver(self.workers)  # its imports overlap the caller's planning
 
     def _limit_threads(self):
         if self._saved_environment is None:  # a pool restarted after a worker died keeps the first's
             self._saved_environment = {name: os.environ.get(name) for name in THREAD_LIMIT_VARIABLES}
-            threads = str(max(1, available_cores() // self.workers))
-            for name in THREAD_LIMIT_VARIABLES:
-                os.environ.setdefault(name, threads)
+            for name, value in pool.thread_limits(self.workers).items():
+                os.environ.setdefault(name, value)
 
     def _start(self, jobs):
         if self._pool is not None:
@@ -801,11 +755,7 @@ class ProcessExecutor(Executor):
         self._pool = ProcessPoolExecutor(self.workers, mp_context=self._context())
 
     def _context(self):
-        context = multiprocessing.get_context(self.start_method)
-        if self.start_method == "forkserver":
-            # The server imports meshmark once; each worker is a fork of it, not a fresh import.
-            context.set_forkserver_preload([__name__, *WORKER_PRELOAD])
-        return context
+        return pool.context(self.start_method)
 
     def run(self, function, jobs, *shared):
         """As :meth:`Executor.run`. A worker that dies (killed, out of memory) breaks the pool

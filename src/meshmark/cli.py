@@ -320,6 +320,10 @@ def embed(inputs, output, key, key_file, message, copies_file, bits, strength, m
     -o/--out-dir FOLDER: every mesh is written there under its own name with its record, on all
     cores or a Dask cluster; a bad file is reported at the end (exit 2) and the others go on.
     """
+    from . import pool
+
+    if copies_file is None:  # a catalogue's workers start importing now, beside this process's imports
+        pool.start_early(inputs, folders=[output], jobs=jobs, scheduler=scheduler)
     from . import batch
 
     if mrms is not None and strength is not None:
@@ -513,6 +517,11 @@ def detect(suspects, original, key, key_file, record_path, message, false_alarm,
     Dask cluster; exit 2 if any file failed (after all others ran), else 1 if any suspect was not
     detected, else 0.
     """
+    from . import pool
+
+    if catalogue_path is None:  # a catalogue's workers start importing now, beside this process's imports
+        pool.start_early(suspects, folders=[original, record_path, tamper_map, report_path], jobs=jobs,
+                         scheduler=scheduler)
     from . import batch
 
     secret = _key(key, key_file)
