@@ -196,17 +196,38 @@ class _Level:
         self.n_fine = int(n_fine.sum())
         self.n_coarse = int(n_coarse.sum())
         self.p_entries, self.p_first, self.p_runs = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order)
-        # P[i, p_first[i] + c] = p_entries[c, i]; column j of Q covers fine rows
-        # window[j] .. window[j] + order: Q[window[j] + a, j] = q_entries[a, j].
         n_detail = n_fine - n_coarse
-        sequence = np.repeat(np.arange(len(n_fine)), n_detail)
-        local = np.arange(len(sequence)) - _starts(n_detail)[sequence]
-        self.window = _starts(n_fine)[sequence] + 2 * local
-        self.remaining = n_detail[sequence] - 1 - local  # later windows of the same sequence
+        self._sizes = (n_fine, n_detail)
         self.single = len(n_fine) == 1  # windows 0, 2, 4, ...: strided slices, no index arrays
         # A window in the middle of the longest sequence shows the typical index pattern.
         longest = int(np.argmax(n_detail))
         self.typical = int(_starts(n_detail)[longest] + n_detail[longest] // 2)
+
+    # P[i, p_first[i] + c] = p_entries[c, i]; column j of Q covers fine rows
+    # window[j] .. window[j] + order: Q[window[j] + a, j] = q_entries[a, j]. Built when first
+    # used, and in closed form for one sequence (the packed form costs some 15 ms at 10^6).
+    @cached_property
+    def window(self):
+        if self.single:
+            return 2 * np.arange(self.n_detail)
+        n_fine, _ = self._sizes
+        sequence, local = self._local
+        return _starts(n_fine)[sequence] + 2 * local
+
+    @cached_property
+    def remaining(self):
+        """Later windows of the same sequence, ``remaining[j]`` for window ``j``."""
+        if self.single:
+            return np.arange(self.n_detail - 1, -1, -1)
+        _, n_detail = self._sizes
+        sequence, local = self._local
+        return n_detail[sequence] - 1 - local
+
+    @cached_property
+    def _local(self):
+        n_fine, n_detail = self._sizes
+        sequence = np.repeat(np.arange(len(n_fine)), n_detail)
+        return sequence, np.arange(len(sequence)) - _starts(n_detail)[sequence]
 
     @property
     def n_detail(self):
@@ -223,7 +244,7 @@ class _Level:
 
     @cached_property
     def q_cholesky(self):
-        gram = _banded_gram_q(self.q_entries, self.remaining, self.order)
+        gram = _banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order)
         return scipy.linalg.cholesky_banded(gram, lower=True, check_finite=False)
 
     def p_matrix(self):
@@ -671,14 +692,21 @@ def _column_blocks(p_first, n_coarse, order):
 
 def _banded_gram_q(q_entries, remaining, order):
     """Lower banded form of Q.T Q: columns j and j + d overlap on order + 1 - 2d fine rows when
-    they belong to the same packed sequence (``remaining[j] >= d``), and not at all otherwise."""
+    they belong to the same packed sequence (``remaining[j] >= d``), and not at all otherwise.
+    ``remaining`` None: one sequence, where they always do (a factor of 1 left out)."""
     k = order
     m = q_entries.shape[1]
     bands = np.zeros((k // 2 + 1, m))
     for d in range(min(k // 2 + 1, m)):
-        same = remaining[: m - d] >= d
-        for a in range(2 * d, k + 1):
-            bands[d, : m - d] += q_entries[a, : m - d] * q_entries[a - 2 * d, d:] * same
+        for j0 in range(0, m - d, BLOCK):  # in cache; element by element, so no bit changes
+            j1 = min(j0 + BLOCK, m - d)
+            band = bands[d, j0:j1]
+            same = None if remaining is None else remaining[j0:j1] >= d
+            for a in range(2 * d, k + 1):
+                term = q_entries[a, j0:j1] * q_entries[a - 2 * d, j0 + d:j1 + d]
+                if same is not None:
+                    term *= same
+                band += term
     return bands
 
 
