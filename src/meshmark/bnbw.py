@@ -239,13 +239,11 @@ class _Level:
 
     @cached_property
     def p_cholesky(self):
-        gram = _banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order)
-        return scipy.linalg.cholesky_banded(gram, lower=True, check_finite=False)
+        return _cholesky(_banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order))
 
     @cached_property
     def q_cholesky(self):
-        gram = _banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order)
-        return scipy.linalg.cholesky_banded(gram, lower=True, check_finite=False)
+        return _cholesky(_banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order))
 
     def p_matrix(self):
         k = self.order
@@ -347,17 +345,29 @@ class _Level:
     def coarse(self, fine):
         """Coarse coefficients of the fine sequence: ``(P.T P) coarse = P.T fine``."""
         return scipy.linalg.cho_solve_banded(
-            (self.p_cholesky, True), self.p_transpose_times(fine), check_finite=False
+            (self.p_cholesky, True), self.p_transpose_times(fine), check_finite=False, overwrite_b=True
         )
 
     def detail(self, fine):
         """Detail coefficients of the fine sequence: ``(Q.T Q) detail = Q.T fine``."""
         return scipy.linalg.cho_solve_banded(
-            (self.q_cholesky, True), self.q_transpose_times(fine), check_finite=False
+            (self.q_cholesky, True), self.q_transpose_times(fine), check_finite=False, overwrite_b=True
         )
 
     def synthesize(self, coarse, detail):
         return self.p_times(coarse) + self.q_times(detail)
+
+
+def _cholesky(gram):
+    """Lower banded Cholesky factor of a Gram matrix in lower banded form, in its place: LAPACK's
+    ``pbtrf`` as ``scipy.linalg.cholesky_banded`` calls it, without that function's copy (and
+    without a transposed copy: the bands are built in Fortran order)."""
+    factor, info = scipy.linalg.lapack.dpbtrf(gram, lower=1, overwrite_ab=1)
+    if info > 0:
+        raise np.linalg.LinAlgError(f"{info}-th leading minor not positive definite")
+    if info < 0:
+        raise ValueError(f"illegal value in {-info}-th argument of internal pbtrf")
+    return factor
 
 
 def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
@@ -615,7 +625,7 @@ def _eliminate(system, zero, order, m, out):
 def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
     """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
     k = order
-    bands = np.zeros((k, n_coarse))
+    bands = np.zeros((n_coarse, k)).T  # Fortran order, as LAPACK takes it (no copy)
     for j0, j1, c, r0, r1, nonzero in column_terms:
         for d in range(k - c):
             if nonzero is not None:
@@ -696,7 +706,7 @@ def _banded_gram_q(q_entries, remaining, order):
     ``remaining`` None: one sequence, where they always do (a factor of 1 left out)."""
     k = order
     m = q_entries.shape[1]
-    bands = np.zeros((k // 2 + 1, m))
+    bands = np.zeros((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
     for d in range(min(k // 2 + 1, m)):
         for j0 in range(0, m - d, BLOCK):  # in cache; element by element, so no bit changes
             j1 = min(j0 + BLOCK, m - d)
