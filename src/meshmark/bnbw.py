@@ -120,13 +120,19 @@ def hartley_judd(values, order=4):
     if np.any(steps < 0):
         raise ValueError("values must be ascending (sort them first)")
     span = values[-1] - values[0]
-    rise = steps / span if span > 0 else np.zeros(n - 1)
-    chords = np.hypot(1.0 / max(n - 1, 1), rise)
-    cumulative = np.concatenate([[0.0], np.cumsum(chords)])
-    spans = cumulative[order - 1 :] - cumulative[: n - order + 1]
-    positions = np.cumsum(spans)
-    interior = positions[:-1] / positions[-1]
-    return np.concatenate([np.zeros(order), interior, np.ones(order)])
+    rise = np.divide(steps, span, out=steps) if span > 0 else np.zeros(n - 1)
+    chords = np.hypot(1.0 / max(n - 1, 1), rise, out=rise)
+    # Sums written in place of the arrays they are built from (no concatenated copies).
+    cumulative = np.empty(n)
+    cumulative[0] = 0.0
+    np.cumsum(chords, out=cumulative[1:])
+    spans = np.subtract(cumulative[order - 1 :], cumulative[: n - order + 1], out=chords[: n - order + 1])
+    knots = np.empty(n + order)
+    positions = np.cumsum(spans, out=cumulative[: n - order + 1])
+    knots[:order] = 0.0
+    np.divide(positions[:-1], positions[-1], out=knots[order:n])
+    knots[n:] = 1.0
+    return knots
 
 
 def coarsen(knots, order=4):
@@ -331,15 +337,40 @@ class _Level:
         return self.window + a
 
     def q_times(self, detail):
+        if self.single:
+            return self._q_times_single(detail)
         out = np.zeros(self.n_fine)
         for a in range(self.order + 1):
             out[self._rows(a)] += self.q_entries[a] * detail
         return out
 
+    def _q_times_single(self, detail):
+        # Fine row 2 t + e collects q[a, j] * detail[j] for j = t - (a - e) / 2, the a of its
+        # parity ascending, as the unblocked sum does; a block of rows at a time stays in cache.
+        k, m, q = self.order, self.n_detail, self.q_entries
+        out = np.empty(self.n_fine)
+        half = max(BLOCK // 2, 1)
+        for e in range(2):
+            count = (self.n_fine - e + 1) // 2
+            for t0 in range(0, count, half):
+                t1 = min(t0 + half, count)
+                block = np.zeros(t1 - t0)
+                for a in range(e, k + 1, 2):
+                    s = (a - e) // 2
+                    lo, hi = max(t0, s), min(t1, m + s)
+                    if lo < hi:
+                        block[lo - t0:hi - t0] += q[a, lo - s:hi - s] * detail[lo - s:hi - s]
+                out[e + 2 * t0:e + 2 * t1:2] = block
+        return out
+
     def q_transpose_times(self, fine):
         out = np.zeros(self.n_detail)
-        for a in range(self.order + 1):
-            out += self.q_entries[a] * fine[self._rows(a)]
+        for j0 in range(0, self.n_detail, BLOCK):  # in cache; column by column, no bit changes
+            j1 = min(j0 + BLOCK, self.n_detail)
+            block = out[j0:j1]
+            for a in range(self.order + 1):
+                rows = slice(2 * j0 + a, 2 * j1 + a - 1, 2) if self.single else self.window[j0:j1] + a
+                block += self.q_entries[a, j0:j1] * fine[rows]
         return out
 
     def coarse(self, fine):
@@ -416,19 +447,22 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
             c0 = int(coarse_base[s]) + 1 + p0
             nearby = [coarse[c0 + j:c0 + j + p1 - p0] for j in range(2 * degree)]
             spans = _spans(nearby, degree)
+            columns = np.arange(p0, p1) + coarse_starts[s]
+            inside = max(min(p1, body_pairs) - p0, 0)
             for e in range(2):  # the first, then the second row of each pair
                 f0 = row0 + order * int(s) + 2 * p0 + e
                 x = [fine[f0 + r:f0 + r + 2 * (p1 - p0):2] for r in range(order)]
-                alpha = _oslo(nearby, spans, x, degree, np.ones(p1 - p0))
+                alpha = _oslo(nearby, spans, x, degree)
                 r0, r1 = row0 + 2 * p0 + e, row0 + 2 * p1
                 for c in range(order):
                     entries[c, r0:r1:2] = alpha[c]
-                    nonzero[e, c] |= bool(alpha[c].any())
-                    inside = max(min(p1, body_pairs) - p0, 0)
-                    count_c = np.count_nonzero(alpha[c][:inside])
+                    # Non-zeros counted once for the body and once for the rest (no any()).
+                    count_c = np.count_nonzero(alpha[c][:inside]) if inside else 0
+                    tail = np.count_nonzero(alpha[c][inside:]) if inside < p1 - p0 else 0
+                    nonzero[e, c] |= count_c > 0 or tail > 0
                     body[e, c] |= count_c > 0
                     mixed[e, c] |= 0 < count_c < inside
-                first[r0:r1:2] = np.arange(p0, p1) + coarse_starts[s]
+                first[r0:r1:2] = columns
         body_end = row0 + 2 * body_pairs if not mixed.any() else row0
         runs.append((row0, row0 + 2 * count, nonzero, body_end, body))
     ends = np.cumsum(n_fine)
@@ -445,7 +479,7 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         # Coarse knots around each row's interval, gathered once: nearby[j] = coarse[mu + j - degree + 1].
         nearby = [coarse[coarse_knot + j] for j in range(1 - degree, degree + 1)]
         x = [None] + [fine[fine_knot + r] for r in range(1, order)]
-        alpha = _oslo(nearby, _spans(nearby, degree), x, degree, np.ones(len(rows)))
+        alpha = _oslo(nearby, _spans(nearby, degree), x, degree)
         for c in range(order):
             entries[c, rows] = alpha[c]
         first[rows] = mu - degree + coarse_starts[sequence]
@@ -458,15 +492,15 @@ def _spans(nearby, degree):
                      for r in range(1, degree + 1)]
 
 
-def _oslo(nearby, spans, x, degree, one):
+def _oslo(nearby, spans, x, degree):
     """The Oslo recurrence of :func:`_knot_insertion_rows`: the ``degree + 1`` discrete
     B-splines of rows whose coarse knots are ``nearby`` and whose fine knots are ``x[1:]``."""
-    alpha = [one]
+    alpha = [1.0]  # a scalar: 1 * weight is weight and 1 - weight the same, without the products
     for r in range(1, degree + 1):
         grown = [None] * (r + 1)
         for position, rho in enumerate(range(1 - r, 1)):
             weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
-            share = alpha[position] * weight
+            share = weight if r == 1 else alpha[position] * weight
             grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
             grown[position + 1] = share
         alpha = grown
@@ -625,19 +659,28 @@ def _eliminate(system, zero, order, m, out):
 def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
     """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
     k = order
-    bands = np.zeros((n_coarse, k)).T  # Fortran order, as LAPACK takes it (no copy)
+    # Fortran order, as LAPACK takes it (no copy); each block of columns is summed in a
+    # contiguous block (in cache) and then copied in.
+    bands = np.empty((n_coarse, k)).T
+    block, start = None, None
     for j0, j1, c, r0, r1, nonzero in column_terms:
+        if j0 != start:
+            if block is not None:
+                bands[:, start:start + block.shape[1]] = block
+            block, start = np.zeros((k, j1 - j0)), j0
         for d in range(k - c):
             if nonzero is not None:
                 terms = _two_rows(r0, r1, nonzero, [c, c + d],
                                   lambda rows: p_entries[c, rows] * p_entries[c + d, rows])
                 if terms is not None:
-                    bands[d, j0:j1] += terms
+                    block[d] += terms
             else:
-                bands[d, j0:j1] += np.bincount(
+                block[d] += np.bincount(
                     p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
                     minlength=j1 - j0,
                 )
+    if block is not None:
+        bands[:, start:start + block.shape[1]] = block
     return bands
 
 
@@ -706,17 +749,21 @@ def _banded_gram_q(q_entries, remaining, order):
     ``remaining`` None: one sequence, where they always do (a factor of 1 left out)."""
     k = order
     m = q_entries.shape[1]
-    bands = np.zeros((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
-    for d in range(min(k // 2 + 1, m)):
-        for j0 in range(0, m - d, BLOCK):  # in cache; element by element, so no bit changes
-            j1 = min(j0 + BLOCK, m - d)
-            band = bands[d, j0:j1]
-            same = None if remaining is None else remaining[j0:j1] >= d
+    bands = np.empty((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
+    for j0 in range(0, m, BLOCK):  # in cache; element by element, so no bit changes
+        j1 = min(j0 + BLOCK, m)
+        block = np.zeros((k // 2 + 1, j1 - j0))
+        for d in range(min(k // 2 + 1, m)):
+            stop = min(j1, m - d)  # column j + d exists
+            if stop <= j0:
+                continue
+            same = None if remaining is None else remaining[j0:stop] >= d
             for a in range(2 * d, k + 1):
-                term = q_entries[a, j0:j1] * q_entries[a - 2 * d, j0 + d:j1 + d]
+                term = q_entries[a, j0:stop] * q_entries[a - 2 * d, j0 + d:stop + d]
                 if same is not None:
                     term *= same
-                band += term
+                block[d, :stop - j0] += term
+        bands[:, j0:j1] = block
     return bands
 
 
