@@ -169,8 +169,8 @@ def test_oslo_rows_in_pairs_equal_the_gathered_rows(order, monkeypatch):
 @pytest.mark.parametrize("order", ORDERS)
 def test_shortcuts_of_the_oslo_runs_change_no_bit(order, monkeypatch):
     """Inside the runs of Oslo pairs, P.T P, P.T x and P x leave out the entries known to be
-    zero, and Q reads its windows' zero pattern off the run (swapping few windows' entries
-    alone): everything equals the scanning path and the path without runs, bit for bit."""
+    zero, and Q reads its windows' zero pattern off the run: everything equals the scanning
+    path and the path without runs, bit for bit."""
     rng = np.random.default_rng(20 + order)
     parts = [np.sort(rng.lognormal(size=3000)), np.sort(rng.integers(0, 60, 900).astype(float)),
              np.sort(rng.random(3)[rng.integers(0, 3, 1200)] + 1e-9 * rng.standard_normal(1200))]
@@ -191,6 +191,31 @@ def test_shortcuts_of_the_oslo_runs_change_no_bit(order, monkeypatch):
     for other in (scanned, without):
         for got, want in zip(arrays_of(other[:-1]), arrays_of(with_runs[:-1])):
             np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_q_windows_meeting_a_zero_pivot_are_eliminated_again_with_pivoting(order, monkeypatch):
+    """Q's null vectors come from elimination without pivoting (the windows of P.T are totally
+    positive); a window whose natural pivot is zero is done again with partial pivoting. Here
+    the equations of every window are put in reverse order, so that the first pivot is zero:
+    the null vectors must still be Q's columns."""
+    k = order
+    values = np.sort(np.random.default_rng(30 + order).lognormal(size=300))
+    step = bnbw.basis(bnbw.hartley_judd(values, order), order, 1)._levels[0]
+    dense = step.p_matrix().toarray()
+    inner = np.arange(k, step.n_detail - k)  # windows away from the clamped ends
+    starts = [int(np.flatnonzero(dense[2 * j])[0]) for j in inner]  # a window starts where its first row does
+    windows = np.array([dense[2 * j:2 * j + k + 1, s:s + k].T for j, s in zip(inner, starts)])
+    system = [[windows[:, k - 1 - c, a].copy() for a in range(k + 1)] for c in range(k)]
+    zero = [[not row.any() for row in equation] for equation in system]
+    assert zero[0][0]  # the reversed first equation does not touch the first row
+    redone = []
+    pivoting = bnbw._eliminate_pivoting
+    monkeypatch.setattr(bnbw, "_eliminate_pivoting", lambda *args: redone.append(args[3]) or pivoting(*args))
+    out = np.empty((k + 1, len(inner)))
+    bnbw._eliminate(system, zero, k, len(inner), out)
+    assert redone == [len(inner)]
+    np.testing.assert_allclose(out, step.q_entries[:, inner], rtol=0, atol=1e-13)
 
 
 def arrays_of(nested):

@@ -609,9 +609,69 @@ def _window_systems(p_entries, p_first, window, typical, order, rows, strided):
 def _eliminate(system, zero, order, m, out):
     """Unit null vectors of the window systems (:func:`_window_systems`), written to ``out``.
 
-    Gaussian elimination with partial pivoting, all windows at once. Entries that are exactly
-    zero in every window of the block (a window's rows touch only some of its columns) are
-    tracked and their terms skipped: x - f * 0 and x + 0 * y are x, bit for bit."""
+    Gaussian elimination without pivoting, all windows at once: a window of P.T is totally
+    positive (P is), and for totally positive matrices elimination in the natural order is
+    backward stable (de Boor and Pinkus 1977), so the pivot tests and swaps of partial
+    pivoting (more than half the work) buy no accuracy. A window whose elimination meets a
+    zero pivot (at a clamped end) comes out non-finite and is done again with partial
+    pivoting. Entries that are exactly zero in every window of the block (a window's rows
+    touch only some of its columns) are tracked and their terms skipped: x - f * 0 and
+    x + 0 * y are x, bit for bit. Every window's result depends on that window alone, not on
+    the block or batch it is computed in."""
+    k = order
+    original = [row[:] for row in system], [row[:] for row in zero]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a zero pivot is redone
+        for c in range(k):
+            pivot = system[c][c]
+            for r in range(c + 1, k):
+                if zero[r][c]:
+                    continue  # a zero factor changes nothing
+                factor = system[r][c] / pivot
+                for a in range(c + 1, k + 1):
+                    if not zero[c][a]:
+                        system[r][a] = system[r][a] - factor * system[c][a]
+                        zero[r][a] = False
+        root = _normalise(_back_substitute(system, zero, k, m), out)
+    bad = np.flatnonzero(~np.isfinite(root))  # a zero pivot leaves an infinite or NaN norm
+    if bad.size:
+        system, zero = original
+        redo = np.empty((k + 1, bad.size))
+        _eliminate_pivoting([[entry[bad] for entry in row] for row in system], [row[:] for row in zero],
+                            k, bad.size, redo)
+        out[:, bad] = redo
+
+
+def _back_substitute(system, zero, order, m):
+    """The null vector of the eliminated (upper triangular) systems, last entry 1."""
+    k = order
+    null = [None] * (k + 1)
+    null[k] = 1.0  # a scalar: x * 1 is x, the products left out
+    for c in range(k - 1, -1, -1):
+        total = None
+        for a in range(c + 1, k + 1):
+            if not zero[c][a]:
+                term = system[c][a] if a == k else system[c][a] * null[a]
+                total = term if total is None else total + term
+        null[c] = np.zeros(m) if total is None else -total / system[c][c]
+    return null
+
+
+def _normalise(null, out):
+    """``null`` scaled to unit length into ``out``; returns the norms. Row by row, so that a
+    window's norm does not depend on how many windows are batched (einsum sums a single column
+    in another order)."""
+    squares = null[0] * null[0]
+    for a in range(1, len(null)):
+        squares = squares + null[a] * null[a]
+    root = np.sqrt(squares)
+    for a in range(len(null)):
+        np.divide(null[a], root, out=out[a])
+    return root
+
+
+def _eliminate_pivoting(system, zero, order, m, out):
+    """:func:`_eliminate` with partial pivoting, for the windows whose elimination without it
+    meets a zero pivot."""
     k = order
     for c in range(k):
         for r in range(c + 1, k):
@@ -620,18 +680,12 @@ def _eliminate(system, zero, order, m, out):
             swap = np.abs(system[r][c]) > np.abs(system[c][c])
             swapped = np.flatnonzero(swap)
             if swapped.size:
-                few = 8 * swapped.size < m  # exchange only those windows' entries (fewer passes)
                 for a in range(c, k + 1):
                     if zero[c][a] and zero[r][a]:
                         continue
                     upper, lower = system[c][a], system[r][a]
-                    if few:  # copies: the entries may be views of P
-                        system[c][a], system[r][a] = upper.copy(), lower.copy()
-                        system[c][a][swapped] = lower[swapped]
-                        system[r][a][swapped] = upper[swapped]
-                    else:
-                        system[c][a] = np.where(swap, lower, upper)
-                        system[r][a] = np.where(swap, upper, lower)
+                    system[c][a] = np.where(swap, lower, upper)
+                    system[r][a] = np.where(swap, upper, lower)
                     zero[c][a] = zero[r][a] = False
         for r in range(c + 1, k):
             if zero[r][c]:
@@ -641,19 +695,7 @@ def _eliminate(system, zero, order, m, out):
                 if not zero[c][a]:
                     system[r][a] = system[r][a] - factor * system[c][a]
                     zero[r][a] = False
-    null = [None] * (k + 1)
-    null[k] = np.ones(m)
-    for c in range(k - 1, -1, -1):
-        total = sum(system[c][a] * null[a] for a in range(c + 1, k + 1) if not zero[c][a])
-        null[c] = -total / system[c][c]
-    # Row by row, so that a window's norm does not depend on how many windows are batched
-    # (einsum sums a single column in another order).
-    squares = null[0] * null[0]
-    for a in range(1, k + 1):
-        squares = squares + null[a] * null[a]
-    root = np.sqrt(squares)
-    for a in range(k + 1):
-        np.divide(null[a], root, out=out[a])
+    _normalise(_back_substitute(system, zero, k, m), out)
 
 
 def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
