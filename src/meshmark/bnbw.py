@@ -452,16 +452,29 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
             for e in range(2):  # the first, then the second row of each pair
                 f0 = row0 + order * int(s) + 2 * p0 + e
                 x = [fine[f0 + r:f0 + r + 2 * (p1 - p0):2] for r in range(order)]
-                alpha = _oslo(nearby, spans, x, degree)
                 r0, r1 = row0 + 2 * p0 + e, row0 + 2 * p1
-                for c in range(order):
-                    entries[c, r0:r1:2] = alpha[c]
-                    # Non-zeros counted once for the body and once for the rest (no any()).
-                    count_c = np.count_nonzero(alpha[c][:inside]) if inside else 0
-                    tail = np.count_nonzero(alpha[c][inside:]) if inside < p1 - p0 else 0
-                    nonzero[e, c] |= count_c > 0 or tail > 0
-                    body[e, c] |= count_c > 0
-                    mixed[e, c] |= 0 < count_c < inside
+                # Body pairs: the weights that are exactly 0 or 1 (a fine knot that is a coarse
+                # knot) are known from the knots' numbering; the rest computed in full.
+                pieces = [(0, inside, _known_weights(x, nearby, f0 - fine_starts[s] - order * int(s),
+                                                     p0, order, 0, inside))] if inside else []
+                if inside < p1 - p0:
+                    pieces.append((inside, p1 - p0, None))
+                for t0, t1, known in pieces:
+                    part = slice(t0, t1)
+                    alpha = _oslo([v[part] for v in nearby], [None] + [[v[part] for v in row] for row in spans[1:]],
+                                  [v[part] for v in x], degree, known)
+                    rows = slice(r0 + 2 * t0, r0 + 2 * t1, 2)
+                    for c in range(order):
+                        entries[c, rows] = alpha[c]
+                        # Non-zeros counted once for the body and once for the rest (no any()).
+                        if isinstance(alpha[c], float):
+                            count_c = (t1 - t0) if alpha[c] else 0
+                        else:
+                            count_c = np.count_nonzero(alpha[c])
+                        nonzero[e, c] |= count_c > 0
+                        if t0 == 0 and inside:  # the body's pairs
+                            body[e, c] |= count_c > 0
+                            mixed[e, c] |= 0 < count_c < inside
                 first[r0:r1:2] = columns
         body_end = row0 + 2 * body_pairs if not mixed.any() else row0
         runs.append((row0, row0 + 2 * count, nonzero, body_end, body))
@@ -492,19 +505,76 @@ def _spans(nearby, degree):
                      for r in range(1, degree + 1)]
 
 
-def _oslo(nearby, spans, x, degree):
+def _oslo(nearby, spans, x, degree, known=None):
     """The Oslo recurrence of :func:`_knot_insertion_rows`: the ``degree + 1`` discrete
-    B-splines of rows whose coarse knots are ``nearby`` and whose fine knots are ``x[1:]``."""
+    B-splines of rows whose coarse knots are ``nearby`` and whose fine knots are ``x[1:]``.
+
+    ``known[r][position]`` (if given) is 0.0 or 1.0 where that weight is known to be exactly
+    that in every row (the fine knot is the coarse knot it is measured from or to), else None.
+    Exact values are carried as Python floats and their operations left out: every quantity
+    here is >= +0 and none is -0, so 0 + y, y - 0, 1 * y and y - y (y = y) give the very bits
+    the array operations would (the pairs' entries are the same with or without ``known``)."""
     alpha = [1.0]  # a scalar: 1 * weight is weight and 1 - weight the same, without the products
     for r in range(1, degree + 1):
         grown = [None] * (r + 1)
         for position, rho in enumerate(range(1 - r, 1)):
-            weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
-            share = weight if r == 1 else alpha[position] * weight
-            grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
+            a = alpha[position]
+            w = None if known is None else known[r][position]
+            if isinstance(a, float) and a == 0.0 or w == 0.0:
+                share = 0.0
+            elif w == 1.0:
+                share = a
+            else:
+                weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
+                share = weight if isinstance(a, float) else a * weight  # a is 1 if a float here
+            grown[position] = _less(a if position == 0 else _plus(grown[position], a), share)
             grown[position + 1] = share
         alpha = grown
     return alpha
+
+
+def _plus(g, a):
+    """``g + a`` of :func:`_oslo`'s quantities, a float 0 left out."""
+    if isinstance(g, float) and g == 0.0:
+        return a
+    if isinstance(a, float) and a == 0.0:
+        return g
+    return g + a
+
+
+def _less(a, share):
+    """``a - share`` of :func:`_oslo`'s quantities: ``a`` itself less 0, exactly 0 less itself."""
+    if isinstance(share, float) and share == 0.0:
+        return a
+    if share is a:
+        return 0.0
+    return a - share
+
+
+def _known_weights(x, nearby, fine_knot, p0, order, t0, t1):
+    """Which Oslo weights of the body pairs ``t0 .. t1`` of a block are exactly 0 or 1, for
+    :func:`_oslo`: ``x[r]`` (local fine knot ``fine_knot + r`` at pair ``p0``) is the coarse knot
+    ``nearby[j]`` (local coarse knot ``1 + p0 + j``) when it is an odd interior knot, the one
+    coarsening kept, and the numbering puts it there. Checked on the first and last pair (a
+    miss leaves that weight to be computed)."""
+    degree = order - 1
+    known = [None]
+    for r in range(1, degree + 1):
+        row = []
+        interior = fine_knot + r - order
+        kept = interior % 2 == 1 and interior >= 0
+        j = order + (interior - 1) // 2 - 1 - p0 if kept else None
+        for rho in range(1 - r, 1):
+            value = None
+            if j == rho + degree - 1:
+                value = 0.0
+            elif j == rho + r + degree - 1:
+                value = 1.0
+            if value is not None and not (x[r][t0] == nearby[j][t0] and x[r][t1 - 1] == nearby[j][t1 - 1]):
+                value = None
+            row.append(value)
+        known.append(row)
+    return known
 
 
 def _detail_columns(p_entries, p_first, window, typical_window, order, runs=()):
