@@ -800,10 +800,11 @@ def _column_terms(p_entries, p_first, n_coarse, order, runs):
     """What the coarse columns of P collect, ``BLOCK`` columns at a time: ``(j0, j1, c, r0, r1,
     nonzero)`` for the entries ``c`` of rows ``r0 .. r1`` landing in columns ``j0 .. j1``.
     ``nonzero`` is None unless these are two rows per column (:func:`_in_pairs`); then
-    ``nonzero[e, c']`` is False where entry ``c'`` of rows ``r0 + e, r0 + e + 2, ...`` is known
+    ``nonzero[e][c']`` is False where entry ``c'`` of rows ``r0 + e, r0 + e + 2, ...`` is known
     to be exactly zero (rows inside one of the Oslo ``runs``). Worked out once per level."""
     starts = [run[0] for run in runs]
-    unknown = np.ones((2, order), dtype=bool)
+    unknown = [[True] * order, [True] * order]
+    known_lists = [run[2].tolist() for run in runs]  # lists: read per term, numpy indexing is slow
     terms = []
     for j0, j1, rows in _column_blocks(p_first, n_coarse, order):
         for c, (r0, r1) in enumerate(rows):
@@ -811,7 +812,7 @@ def _column_terms(p_entries, p_first, n_coarse, order, runs):
             i = bisect.bisect_right(starts, r0) - 1
             if i >= 0 and r1 <= runs[i][1]:
                 # Inside a run the rows are in pairs by construction: no need to scan them.
-                row0, known = runs[i][0], runs[i][2]
+                row0, known = runs[i][0], known_lists[i]
                 if (r0 - row0) % 2 == 0 and r1 - r0 == 2 * (j1 - j0) > 0 and p_first[r0] == j0 - c:
                     nonzero = known
             elif _in_pairs(p_first, r0, r1, j0 - c, j1 - j0):
@@ -826,7 +827,7 @@ def _two_rows(r0, r1, nonzero, entries, product):
     ``entries`` are known to be exactly zero is left out (its product is +-0, and the sums
     these terms go to start at +0, so they never hold -0 and adding +-0 changes no bit);
     None when both are."""
-    terms = [product(slice(r0 + e, r1, 2)) for e in range(2) if nonzero[e, entries].all()]
+    terms = [product(slice(r0 + e, r1, 2)) for e in range(2) if all(nonzero[e][c] for c in entries)]
     if not terms:
         return None
     return terms[0] + terms[1] if len(terms) == 2 else terms[0]
