@@ -612,7 +612,8 @@ def _null_vectors(p_entries, p_first, window, typical, order, out, runs=()):
     if known is None:
         system, zero = _window_systems(p_entries, p_first, window, typical, k, rows, strided)
     else:  # read off the run's pattern, which is what the scans below would find
-        system = [[p_entries[c - typical[a], rows(a)] if 0 <= c - typical[a] < k else np.zeros(m)
+        nothing = np.zeros(m)  # shared: the elimination replaces entries, never writes into them
+        system = [[p_entries[c - typical[a], rows(a)] if 0 <= c - typical[a] < k else nothing
                    for a in range(k + 1)] for c in range(k)]
         zero = [[not known[a][c] for a in range(k + 1)] for c in range(k)]
     _eliminate(system, zero, k, m, out)
