@@ -529,7 +529,7 @@ def _oslo(nearby, spans, x, degree, known=None):
                 share = a
             else:
                 weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
-                share = weight if isinstance(a, float) else a * weight  # a is 1 if a float here
+                share = weight if isinstance(a, float) and a == 1.0 else a * weight
             grown[position] = _less(a if position == 0 else _plus(grown[position], a), share)
             grown[position + 1] = share
         alpha = grown
