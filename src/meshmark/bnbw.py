@@ -863,14 +863,17 @@ def _column_blocks(p_first, n_coarse, order):
 def _banded_gram_q(q_entries, remaining, order):
     """Lower banded form of Q.T Q: columns j and j + d overlap on order + 1 - 2d fine rows when
     they belong to the same packed sequence (``remaining[j] >= d``), and not at all otherwise.
-    ``remaining`` None: one sequence, where they always do (a factor of 1 left out)."""
+    ``remaining`` None: one sequence, where they always do (a factor of 1 left out). The
+    diagonal is 1: the columns are normalised to unit length (the sum of their squares would
+    differ from 1 by rounding alone)."""
     k = order
     m = q_entries.shape[1]
     bands = np.empty((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
     for j0 in range(0, m, BLOCK):  # in cache; element by element, so no bit changes
         j1 = min(j0 + BLOCK, m)
         block = np.zeros((k // 2 + 1, j1 - j0))
-        for d in range(min(k // 2 + 1, m)):
+        block[0] = 1.0
+        for d in range(1, min(k // 2 + 1, m)):
             stop = min(j1, m - d)  # column j + d exists
             if stop <= j0:
                 continue
