@@ -344,11 +344,13 @@ class _Level:
             out[self._rows(a)] += self.q_entries[a] * detail
         return out
 
-    def _q_times_single(self, detail):
+    def _q_times_single(self, detail, out=None):
         # Fine row 2 t + e collects q[a, j] * detail[j] for j = t - (a - e) / 2, the a of its
         # parity ascending, as the unblocked sum does; a block of rows at a time stays in cache.
+        # With ``out`` (P x), each row's sum is added to it: P x + Q x without two more arrays.
         k, m, q = self.order, self.n_detail, self.q_entries
-        out = np.empty(self.n_fine)
+        add = out is not None
+        out = np.empty(self.n_fine) if out is None else out
         half = max(BLOCK // 2, 1)
         for e in range(2):
             count = (self.n_fine - e + 1) // 2
@@ -360,7 +362,10 @@ class _Level:
                     lo, hi = max(t0, s), min(t1, m + s)
                     if lo < hi:
                         block[lo - t0:hi - t0] += q[a, lo - s:hi - s] * detail[lo - s:hi - s]
-                out[e + 2 * t0:e + 2 * t1:2] = block
+                if add:
+                    out[e + 2 * t0:e + 2 * t1:2] += block
+                else:
+                    out[e + 2 * t0:e + 2 * t1:2] = block
         return out
 
     def q_transpose_times(self, fine):
@@ -386,6 +391,10 @@ class _Level:
         )
 
     def synthesize(self, coarse, detail):
+        if self.single:
+            # P x + Q x in P x's array (p + q is q + p, bit for bit): two fewer arrays of the
+            # fine length, whose fresh pages cost more than the sums (some 2 us per 4 kB page).
+            return self._q_times_single(detail, out=self.p_times(coarse))
         return self.p_times(coarse) + self.q_times(detail)
 
 
