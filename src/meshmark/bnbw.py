@@ -120,13 +120,19 @@ def hartley_judd(values, order=4):
     if np.any(steps < 0):
         raise ValueError("values must be ascending (sort them first)")
     span = values[-1] - values[0]
-    rise = steps / span if span > 0 else np.zeros(n - 1)
-    chords = np.hypot(1.0 / max(n - 1, 1), rise)
-    cumulative = np.concatenate([[0.0], np.cumsum(chords)])
-    spans = cumulative[order - 1 :] - cumulative[: n - order + 1]
-    positions = np.cumsum(spans)
-    interior = positions[:-1] / positions[-1]
-    return np.concatenate([np.zeros(order), interior, np.ones(order)])
+    rise = np.divide(steps, span, out=steps) if span > 0 else np.zeros(n - 1)
+    chords = np.hypot(1.0 / max(n - 1, 1), rise, out=rise)
+    # Sums written in place of the arrays they are built from (no concatenated copies).
+    cumulative = np.empty(n)
+    cumulative[0] = 0.0
+    np.cumsum(chords, out=cumulative[1:])
+    spans = np.subtract(cumulative[order - 1 :], cumulative[: n - order + 1], out=chords[: n - order + 1])
+    knots = np.empty(n + order)
+    positions = np.cumsum(spans, out=cumulative[: n - order + 1])
+    knots[:order] = 0.0
+    np.divide(positions[:-1], positions[-1], out=knots[order:n])
+    knots[n:] = 1.0
+    return knots
 
 
 def coarsen(knots, order=4):
@@ -196,17 +202,38 @@ class _Level:
         self.n_fine = int(n_fine.sum())
         self.n_coarse = int(n_coarse.sum())
         self.p_entries, self.p_first, self.p_runs = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order)
-        # P[i, p_first[i] + c] = p_entries[c, i]; column j of Q covers fine rows
-        # window[j] .. window[j] + order: Q[window[j] + a, j] = q_entries[a, j].
         n_detail = n_fine - n_coarse
-        sequence = np.repeat(np.arange(len(n_fine)), n_detail)
-        local = np.arange(len(sequence)) - _starts(n_detail)[sequence]
-        self.window = _starts(n_fine)[sequence] + 2 * local
-        self.remaining = n_detail[sequence] - 1 - local  # later windows of the same sequence
+        self._sizes = (n_fine, n_detail)
         self.single = len(n_fine) == 1  # windows 0, 2, 4, ...: strided slices, no index arrays
         # A window in the middle of the longest sequence shows the typical index pattern.
         longest = int(np.argmax(n_detail))
         self.typical = int(_starts(n_detail)[longest] + n_detail[longest] // 2)
+
+    # P[i, p_first[i] + c] = p_entries[c, i]; column j of Q covers fine rows
+    # window[j] .. window[j] + order: Q[window[j] + a, j] = q_entries[a, j]. Built when first
+    # used, and in closed form for one sequence (the packed form costs some 15 ms at 10^6).
+    @cached_property
+    def window(self):
+        if self.single:
+            return 2 * np.arange(self.n_detail)
+        n_fine, _ = self._sizes
+        sequence, local = self._local
+        return _starts(n_fine)[sequence] + 2 * local
+
+    @cached_property
+    def remaining(self):
+        """Later windows of the same sequence, ``remaining[j]`` for window ``j``."""
+        if self.single:
+            return np.arange(self.n_detail - 1, -1, -1)
+        _, n_detail = self._sizes
+        sequence, local = self._local
+        return n_detail[sequence] - 1 - local
+
+    @cached_property
+    def _local(self):
+        n_fine, n_detail = self._sizes
+        sequence = np.repeat(np.arange(len(n_fine)), n_detail)
+        return sequence, np.arange(len(sequence)) - _starts(n_detail)[sequence]
 
     @property
     def n_detail(self):
@@ -218,13 +245,11 @@ class _Level:
 
     @cached_property
     def p_cholesky(self):
-        gram = _banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order)
-        return scipy.linalg.cholesky_banded(gram, lower=True, check_finite=False)
+        return _cholesky(_banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order))
 
     @cached_property
     def q_cholesky(self):
-        gram = _banded_gram_q(self.q_entries, self.remaining, self.order)
-        return scipy.linalg.cholesky_banded(gram, lower=True, check_finite=False)
+        return _cholesky(_banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order))
 
     def p_matrix(self):
         k = self.order
@@ -312,31 +337,77 @@ class _Level:
         return self.window + a
 
     def q_times(self, detail):
+        if self.single:
+            return self._q_times_single(detail)
         out = np.zeros(self.n_fine)
         for a in range(self.order + 1):
             out[self._rows(a)] += self.q_entries[a] * detail
         return out
 
+    def _q_times_single(self, detail, out=None):
+        # Fine row 2 t + e collects q[a, j] * detail[j] for j = t - (a - e) / 2, the a of its
+        # parity ascending, as the unblocked sum does; a block of rows at a time stays in cache.
+        # With ``out`` (P x), each row's sum is added to it: P x + Q x without two more arrays.
+        k, m, q = self.order, self.n_detail, self.q_entries
+        add = out is not None
+        out = np.empty(self.n_fine) if out is None else out
+        half = max(BLOCK // 2, 1)
+        for e in range(2):
+            count = (self.n_fine - e + 1) // 2
+            for t0 in range(0, count, half):
+                t1 = min(t0 + half, count)
+                block = np.zeros(t1 - t0)
+                for a in range(e, k + 1, 2):
+                    s = (a - e) // 2
+                    lo, hi = max(t0, s), min(t1, m + s)
+                    if lo < hi:
+                        block[lo - t0:hi - t0] += q[a, lo - s:hi - s] * detail[lo - s:hi - s]
+                if add:
+                    out[e + 2 * t0:e + 2 * t1:2] += block
+                else:
+                    out[e + 2 * t0:e + 2 * t1:2] = block
+        return out
+
     def q_transpose_times(self, fine):
         out = np.zeros(self.n_detail)
-        for a in range(self.order + 1):
-            out += self.q_entries[a] * fine[self._rows(a)]
+        for j0 in range(0, self.n_detail, BLOCK):  # in cache; column by column, no bit changes
+            j1 = min(j0 + BLOCK, self.n_detail)
+            block = out[j0:j1]
+            for a in range(self.order + 1):
+                rows = slice(2 * j0 + a, 2 * j1 + a - 1, 2) if self.single else self.window[j0:j1] + a
+                block += self.q_entries[a, j0:j1] * fine[rows]
         return out
 
     def coarse(self, fine):
         """Coarse coefficients of the fine sequence: ``(P.T P) coarse = P.T fine``."""
         return scipy.linalg.cho_solve_banded(
-            (self.p_cholesky, True), self.p_transpose_times(fine), check_finite=False
+            (self.p_cholesky, True), self.p_transpose_times(fine), check_finite=False, overwrite_b=True
         )
 
     def detail(self, fine):
         """Detail coefficients of the fine sequence: ``(Q.T Q) detail = Q.T fine``."""
         return scipy.linalg.cho_solve_banded(
-            (self.q_cholesky, True), self.q_transpose_times(fine), check_finite=False
+            (self.q_cholesky, True), self.q_transpose_times(fine), check_finite=False, overwrite_b=True
         )
 
     def synthesize(self, coarse, detail):
+        if self.single:
+            # P x + Q x in P x's array (p + q is q + p, bit for bit): two fewer arrays of the
+            # fine length, whose fresh pages cost more than the sums (some 2 us per 4 kB page).
+            return self._q_times_single(detail, out=self.p_times(coarse))
         return self.p_times(coarse) + self.q_times(detail)
+
+
+def _cholesky(gram):
+    """Lower banded Cholesky factor of a Gram matrix in lower banded form, in its place: LAPACK's
+    ``pbtrf`` as ``scipy.linalg.cholesky_banded`` calls it, without that function's copy (and
+    without a transposed copy: the bands are built in Fortran order)."""
+    factor, info = scipy.linalg.lapack.dpbtrf(gram, lower=1, overwrite_ab=1)
+    if info > 0:
+        raise np.linalg.LinAlgError(f"{info}-th leading minor not positive definite")
+    if info < 0:
+        raise ValueError(f"illegal value in {-info}-th argument of internal pbtrf")
+    return factor
 
 
 def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
@@ -369,6 +440,9 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     half = max(BLOCK // 2, 1)
     pairs = np.minimum(n_coarse - order, (n_fine - 1 - order) // 2) + 1
     paired = pairs >= half
+    # Pairs per pass: the recurrence keeps few temporaries per row, so more rows than a block
+    # still stay in cache, and fewer passes cost fewer calls (level 1 of 10^6: 21 -> 17 ms).
+    chunk = max(2 * BLOCK, 1)
     rest = np.ones(n, dtype=bool)
     runs = []
     for s in np.flatnonzero(paired):
@@ -378,26 +452,42 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         nonzero = np.zeros((2, order), dtype=bool)
         body, mixed = np.zeros((2, order), dtype=bool), np.zeros((2, order), dtype=bool)
         body_pairs = max(count - order, 0)  # the last pairs feel the clamped end knots
-        for p0 in range(0, count, half):
-            p1 = min(p0 + half, count)
+        for p0 in range(0, count, chunk):
+            p1 = min(p0 + chunk, count)
             # nearby[j] = coarse[mu + j - degree + 1] for the pairs p0 .. p1: slices (views),
             # and their differences, computed once for both rows of a pair.
             c0 = int(coarse_base[s]) + 1 + p0
             nearby = [coarse[c0 + j:c0 + j + p1 - p0] for j in range(2 * degree)]
             spans = _spans(nearby, degree)
+            columns = np.arange(p0, p1) + coarse_starts[s]
+            inside = max(min(p1, body_pairs) - p0, 0)
             for e in range(2):  # the first, then the second row of each pair
                 f0 = row0 + order * int(s) + 2 * p0 + e
                 x = [fine[f0 + r:f0 + r + 2 * (p1 - p0):2] for r in range(order)]
-                alpha = _oslo(nearby, spans, x, degree, np.ones(p1 - p0))
                 r0, r1 = row0 + 2 * p0 + e, row0 + 2 * p1
-                for c in range(order):
-                    entries[c, r0:r1:2] = alpha[c]
-                    nonzero[e, c] |= bool(alpha[c].any())
-                    inside = max(min(p1, body_pairs) - p0, 0)
-                    count_c = np.count_nonzero(alpha[c][:inside])
-                    body[e, c] |= count_c > 0
-                    mixed[e, c] |= 0 < count_c < inside
-                first[r0:r1:2] = np.arange(p0, p1) + coarse_starts[s]
+                # Body pairs: the weights that are exactly 0 or 1 (a fine knot that is a coarse
+                # knot) are known from the knots' numbering; the rest computed in full.
+                pieces = [(0, inside, _known_weights(x, nearby, f0 - fine_starts[s] - order * int(s),
+                                                     p0, order, 0, inside))] if inside else []
+                if inside < p1 - p0:
+                    pieces.append((inside, p1 - p0, None))
+                for t0, t1, known in pieces:
+                    part = slice(t0, t1)
+                    alpha = _oslo([v[part] for v in nearby], [None] + [[v[part] for v in row] for row in spans[1:]],
+                                  [v[part] for v in x], degree, known)
+                    rows = slice(r0 + 2 * t0, r0 + 2 * t1, 2)
+                    for c in range(order):
+                        entries[c, rows] = alpha[c]
+                        # Non-zeros counted once for the body and once for the rest (no any()).
+                        if isinstance(alpha[c], float):
+                            count_c = (t1 - t0) if alpha[c] else 0
+                        else:
+                            count_c = np.count_nonzero(alpha[c])
+                        nonzero[e, c] |= count_c > 0
+                        if t0 == 0 and inside:  # the body's pairs
+                            body[e, c] |= count_c > 0
+                            mixed[e, c] |= 0 < count_c < inside
+                first[r0:r1:2] = columns
         body_end = row0 + 2 * body_pairs if not mixed.any() else row0
         runs.append((row0, row0 + 2 * count, nonzero, body_end, body))
     ends = np.cumsum(n_fine)
@@ -414,7 +504,7 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
         # Coarse knots around each row's interval, gathered once: nearby[j] = coarse[mu + j - degree + 1].
         nearby = [coarse[coarse_knot + j] for j in range(1 - degree, degree + 1)]
         x = [None] + [fine[fine_knot + r] for r in range(1, order)]
-        alpha = _oslo(nearby, _spans(nearby, degree), x, degree, np.ones(len(rows)))
+        alpha = _oslo(nearby, _spans(nearby, degree), x, degree)
         for c in range(order):
             entries[c, rows] = alpha[c]
         first[rows] = mu - degree + coarse_starts[sequence]
@@ -427,19 +517,76 @@ def _spans(nearby, degree):
                      for r in range(1, degree + 1)]
 
 
-def _oslo(nearby, spans, x, degree, one):
+def _oslo(nearby, spans, x, degree, known=None):
     """The Oslo recurrence of :func:`_knot_insertion_rows`: the ``degree + 1`` discrete
-    B-splines of rows whose coarse knots are ``nearby`` and whose fine knots are ``x[1:]``."""
-    alpha = [one]
+    B-splines of rows whose coarse knots are ``nearby`` and whose fine knots are ``x[1:]``.
+
+    ``known[r][position]`` (if given) is 0.0 or 1.0 where that weight is known to be exactly
+    that in every row (the fine knot is the coarse knot it is measured from or to), else None.
+    Exact values are carried as Python floats and their operations left out: every quantity
+    here is >= +0 and none is -0, so 0 + y, y - 0, 1 * y and y - y (y = y) give the very bits
+    the array operations would (the pairs' entries are the same with or without ``known``)."""
+    alpha = [1.0]  # a scalar: 1 * weight is weight and 1 - weight the same, without the products
     for r in range(1, degree + 1):
         grown = [None] * (r + 1)
         for position, rho in enumerate(range(1 - r, 1)):
-            weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
-            share = alpha[position] * weight
-            grown[position] = alpha[position] - share if position == 0 else grown[position] + alpha[position] - share
+            a = alpha[position]
+            w = None if known is None else known[r][position]
+            if isinstance(a, float) and a == 0.0 or w == 0.0:
+                share = 0.0
+            elif w == 1.0:
+                share = a
+            else:
+                weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
+                share = weight if isinstance(a, float) and a == 1.0 else a * weight
+            grown[position] = _less(a if position == 0 else _plus(grown[position], a), share)
             grown[position + 1] = share
         alpha = grown
     return alpha
+
+
+def _plus(g, a):
+    """``g + a`` of :func:`_oslo`'s quantities, a float 0 left out."""
+    if isinstance(g, float) and g == 0.0:
+        return a
+    if isinstance(a, float) and a == 0.0:
+        return g
+    return g + a
+
+
+def _less(a, share):
+    """``a - share`` of :func:`_oslo`'s quantities: ``a`` itself less 0, exactly 0 less itself."""
+    if isinstance(share, float) and share == 0.0:
+        return a
+    if share is a:
+        return 0.0
+    return a - share
+
+
+def _known_weights(x, nearby, fine_knot, p0, order, t0, t1):
+    """Which Oslo weights of the body pairs ``t0 .. t1`` of a block are exactly 0 or 1, for
+    :func:`_oslo`: ``x[r]`` (local fine knot ``fine_knot + r`` at pair ``p0``) is the coarse knot
+    ``nearby[j]`` (local coarse knot ``1 + p0 + j``) when it is an odd interior knot, the one
+    coarsening kept, and the numbering puts it there. Checked on the first and last pair (a
+    miss leaves that weight to be computed)."""
+    degree = order - 1
+    known = [None]
+    for r in range(1, degree + 1):
+        row = []
+        interior = fine_knot + r - order
+        kept = interior % 2 == 1 and interior >= 0
+        j = order + (interior - 1) // 2 - 1 - p0 if kept else None
+        for rho in range(1 - r, 1):
+            value = None
+            if j == rho + degree - 1:
+                value = 0.0
+            elif j == rho + r + degree - 1:
+                value = 1.0
+            if value is not None and not (x[r][t0] == nearby[j][t0] and x[r][t1 - 1] == nearby[j][t1 - 1]):
+                value = None
+            row.append(value)
+        known.append(row)
+    return known
 
 
 def _detail_columns(p_entries, p_first, window, typical_window, order, runs=()):
@@ -477,7 +624,8 @@ def _null_vectors(p_entries, p_first, window, typical, order, out, runs=()):
     if known is None:
         system, zero = _window_systems(p_entries, p_first, window, typical, k, rows, strided)
     else:  # read off the run's pattern, which is what the scans below would find
-        system = [[p_entries[c - typical[a], rows(a)] if 0 <= c - typical[a] < k else np.zeros(m)
+        nothing = np.zeros(m)  # shared: the elimination replaces entries, never writes into them
+        system = [[p_entries[c - typical[a], rows(a)] if 0 <= c - typical[a] < k else nothing
                    for a in range(k + 1)] for c in range(k)]
         zero = [[not known[a][c] for a in range(k + 1)] for c in range(k)]
     _eliminate(system, zero, k, m, out)
@@ -544,9 +692,69 @@ def _window_systems(p_entries, p_first, window, typical, order, rows, strided):
 def _eliminate(system, zero, order, m, out):
     """Unit null vectors of the window systems (:func:`_window_systems`), written to ``out``.
 
-    Gaussian elimination with partial pivoting, all windows at once. Entries that are exactly
-    zero in every window of the block (a window's rows touch only some of its columns) are
-    tracked and their terms skipped: x - f * 0 and x + 0 * y are x, bit for bit."""
+    Gaussian elimination without pivoting, all windows at once: a window of P.T is totally
+    positive (P is), and for totally positive matrices elimination in the natural order is
+    backward stable (de Boor and Pinkus 1977), so the pivot tests and swaps of partial
+    pivoting (more than half the work) buy no accuracy. A window whose elimination meets a
+    zero pivot (at a clamped end) comes out non-finite and is done again with partial
+    pivoting. Entries that are exactly zero in every window of the block (a window's rows
+    touch only some of its columns) are tracked and their terms skipped: x - f * 0 and
+    x + 0 * y are x, bit for bit. Every window's result depends on that window alone, not on
+    the block or batch it is computed in."""
+    k = order
+    original = [row[:] for row in system], [row[:] for row in zero]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a zero pivot is redone
+        for c in range(k):
+            pivot = system[c][c]
+            for r in range(c + 1, k):
+                if zero[r][c]:
+                    continue  # a zero factor changes nothing
+                factor = system[r][c] / pivot
+                for a in range(c + 1, k + 1):
+                    if not zero[c][a]:
+                        system[r][a] = system[r][a] - factor * system[c][a]
+                        zero[r][a] = False
+        root = _normalise(_back_substitute(system, zero, k, m), out)
+    bad = np.flatnonzero(~np.isfinite(root))  # a zero pivot leaves an infinite or NaN norm
+    if bad.size:
+        system, zero = original
+        redo = np.empty((k + 1, bad.size))
+        _eliminate_pivoting([[entry[bad] for entry in row] for row in system], [row[:] for row in zero],
+                            k, bad.size, redo)
+        out[:, bad] = redo
+
+
+def _back_substitute(system, zero, order, m):
+    """The null vector of the eliminated (upper triangular) systems, last entry 1."""
+    k = order
+    null = [None] * (k + 1)
+    null[k] = 1.0  # a scalar: x * 1 is x, the products left out
+    for c in range(k - 1, -1, -1):
+        total = None
+        for a in range(c + 1, k + 1):
+            if not zero[c][a]:
+                term = system[c][a] if a == k else system[c][a] * null[a]
+                total = term if total is None else total + term
+        null[c] = np.zeros(m) if total is None else -total / system[c][c]
+    return null
+
+
+def _normalise(null, out):
+    """``null`` scaled to unit length into ``out``; returns the norms. Row by row, so that a
+    window's norm does not depend on how many windows are batched (einsum sums a single column
+    in another order)."""
+    squares = null[0] * null[0]
+    for a in range(1, len(null)):
+        squares = squares + null[a] * null[a]
+    root = np.sqrt(squares)
+    for a in range(len(null)):
+        np.divide(null[a], root, out=out[a])
+    return root
+
+
+def _eliminate_pivoting(system, zero, order, m, out):
+    """:func:`_eliminate` with partial pivoting, for the windows whose elimination without it
+    meets a zero pivot."""
     k = order
     for c in range(k):
         for r in range(c + 1, k):
@@ -555,18 +763,12 @@ def _eliminate(system, zero, order, m, out):
             swap = np.abs(system[r][c]) > np.abs(system[c][c])
             swapped = np.flatnonzero(swap)
             if swapped.size:
-                few = 8 * swapped.size < m  # exchange only those windows' entries (fewer passes)
                 for a in range(c, k + 1):
                     if zero[c][a] and zero[r][a]:
                         continue
                     upper, lower = system[c][a], system[r][a]
-                    if few:  # copies: the entries may be views of P
-                        system[c][a], system[r][a] = upper.copy(), lower.copy()
-                        system[c][a][swapped] = lower[swapped]
-                        system[r][a][swapped] = upper[swapped]
-                    else:
-                        system[c][a] = np.where(swap, lower, upper)
-                        system[r][a] = np.where(swap, upper, lower)
+                    system[c][a] = np.where(swap, lower, upper)
+                    system[r][a] = np.where(swap, upper, lower)
                     zero[c][a] = zero[r][a] = False
         for r in range(c + 1, k):
             if zero[r][c]:
@@ -576,37 +778,34 @@ def _eliminate(system, zero, order, m, out):
                 if not zero[c][a]:
                     system[r][a] = system[r][a] - factor * system[c][a]
                     zero[r][a] = False
-    null = [None] * (k + 1)
-    null[k] = np.ones(m)
-    for c in range(k - 1, -1, -1):
-        total = sum(system[c][a] * null[a] for a in range(c + 1, k + 1) if not zero[c][a])
-        null[c] = -total / system[c][c]
-    # Row by row, so that a window's norm does not depend on how many windows are batched
-    # (einsum sums a single column in another order).
-    squares = null[0] * null[0]
-    for a in range(1, k + 1):
-        squares = squares + null[a] * null[a]
-    root = np.sqrt(squares)
-    for a in range(k + 1):
-        np.divide(null[a], root, out=out[a])
+    _normalise(_back_substitute(system, zero, k, m), out)
 
 
 def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
     """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
     k = order
-    bands = np.zeros((k, n_coarse))
+    # Fortran order, as LAPACK takes it (no copy); each block of columns is summed in a
+    # contiguous block (in cache) and then copied in.
+    bands = np.empty((n_coarse, k)).T
+    block, start = None, None
     for j0, j1, c, r0, r1, nonzero in column_terms:
+        if j0 != start:
+            if block is not None:
+                bands[:, start:start + block.shape[1]] = block
+            block, start = np.zeros((k, j1 - j0)), j0
         for d in range(k - c):
             if nonzero is not None:
                 terms = _two_rows(r0, r1, nonzero, [c, c + d],
                                   lambda rows: p_entries[c, rows] * p_entries[c + d, rows])
                 if terms is not None:
-                    bands[d, j0:j1] += terms
+                    block[d] += terms
             else:
-                bands[d, j0:j1] += np.bincount(
+                block[d] += np.bincount(
                     p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
                     minlength=j1 - j0,
                 )
+    if block is not None:
+        bands[:, start:start + block.shape[1]] = block
     return bands
 
 
@@ -614,10 +813,11 @@ def _column_terms(p_entries, p_first, n_coarse, order, runs):
     """What the coarse columns of P collect, ``BLOCK`` columns at a time: ``(j0, j1, c, r0, r1,
     nonzero)`` for the entries ``c`` of rows ``r0 .. r1`` landing in columns ``j0 .. j1``.
     ``nonzero`` is None unless these are two rows per column (:func:`_in_pairs`); then
-    ``nonzero[e, c']`` is False where entry ``c'`` of rows ``r0 + e, r0 + e + 2, ...`` is known
+    ``nonzero[e][c']`` is False where entry ``c'`` of rows ``r0 + e, r0 + e + 2, ...`` is known
     to be exactly zero (rows inside one of the Oslo ``runs``). Worked out once per level."""
     starts = [run[0] for run in runs]
-    unknown = np.ones((2, order), dtype=bool)
+    unknown = [[True] * order, [True] * order]
+    known_lists = [run[2].tolist() for run in runs]  # lists: read per term, numpy indexing is slow
     terms = []
     for j0, j1, rows in _column_blocks(p_first, n_coarse, order):
         for c, (r0, r1) in enumerate(rows):
@@ -625,7 +825,7 @@ def _column_terms(p_entries, p_first, n_coarse, order, runs):
             i = bisect.bisect_right(starts, r0) - 1
             if i >= 0 and r1 <= runs[i][1]:
                 # Inside a run the rows are in pairs by construction: no need to scan them.
-                row0, known = runs[i][0], runs[i][2]
+                row0, known = runs[i][0], known_lists[i]
                 if (r0 - row0) % 2 == 0 and r1 - r0 == 2 * (j1 - j0) > 0 and p_first[r0] == j0 - c:
                     nonzero = known
             elif _in_pairs(p_first, r0, r1, j0 - c, j1 - j0):
@@ -640,7 +840,7 @@ def _two_rows(r0, r1, nonzero, entries, product):
     ``entries`` are known to be exactly zero is left out (its product is +-0, and the sums
     these terms go to start at +0, so they never hold -0 and adding +-0 changes no bit);
     None when both are."""
-    terms = [product(slice(r0 + e, r1, 2)) for e in range(2) if nonzero[e, entries].all()]
+    terms = [product(slice(r0 + e, r1, 2)) for e in range(2) if all(nonzero[e][c] for c in entries)]
     if not terms:
         return None
     return terms[0] + terms[1] if len(terms) == 2 else terms[0]
@@ -671,14 +871,28 @@ def _column_blocks(p_first, n_coarse, order):
 
 def _banded_gram_q(q_entries, remaining, order):
     """Lower banded form of Q.T Q: columns j and j + d overlap on order + 1 - 2d fine rows when
-    they belong to the same packed sequence (``remaining[j] >= d``), and not at all otherwise."""
+    they belong to the same packed sequence (``remaining[j] >= d``), and not at all otherwise.
+    ``remaining`` None: one sequence, where they always do (a factor of 1 left out). The
+    diagonal is 1: the columns are normalised to unit length (the sum of their squares would
+    differ from 1 by rounding alone)."""
     k = order
     m = q_entries.shape[1]
-    bands = np.zeros((k // 2 + 1, m))
-    for d in range(min(k // 2 + 1, m)):
-        same = remaining[: m - d] >= d
-        for a in range(2 * d, k + 1):
-            bands[d, : m - d] += q_entries[a, : m - d] * q_entries[a - 2 * d, d:] * same
+    bands = np.empty((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
+    for j0 in range(0, m, BLOCK):  # in cache; element by element, so no bit changes
+        j1 = min(j0 + BLOCK, m)
+        block = np.zeros((k // 2 + 1, j1 - j0))
+        block[0] = 1.0
+        for d in range(1, min(k // 2 + 1, m)):
+            stop = min(j1, m - d)  # column j + d exists
+            if stop <= j0:
+                continue
+            same = None if remaining is None else remaining[j0:stop] >= d
+            for a in range(2 * d, k + 1):
+                term = q_entries[a, j0:stop] * q_entries[a - 2 * d, j0 + d:stop + d]
+                if same is not None:
+                    term *= same
+                block[d, :stop - j0] += term
+        bands[:, j0:j1] = block
     return bands
 
 
