@@ -2,7 +2,7 @@
 re-extraction (FuncEvade), each with its own measured distortion.
 
 Run: python benchmarks/unmodelled_attacks.py [--meshes bunny,horse,venus_head] [--groups affine,smoothing,function]
-     [--trials 1] [--csv out.csv]
+     [--trials 1] [--csv out.csv] [--level 3] [--sections 50]
 
 Every mesh is watermarked once per trial at MRMS 1e-4 (additive, 64 bits above 12,000 vertices,
 else 16; key "unmodelled trial T"), then each attack runs on the watermarked copy (seed T) and
@@ -12,7 +12,9 @@ sampling, ``meshmark.metrics.mrms``; for affine maps, of the copy as the detecto
 back, so what the map adds to noise or simplification), BER, log10 of the false-positive probability, the verdict
 at 1e-6, the registration model the detector chose, and whether the control was detected.
 Rows go to ``--csv`` as they finish (a rerun skips rows already there) and the Markdown table
-is printed at the end.
+is printed at the end. ``--level`` and ``--sections`` set the scheme's analysis level and section
+count (default: the scheme's own); each row records the ones used, and the group ``kept`` holds
+the benchmark attacks a change of them must keep reading (the targets' attacks and others).
 """
 from __future__ import annotations
 
@@ -54,20 +56,35 @@ GROUPS = {
     "issue15": ["meshlab_laplacian:10", "meshlab_twostep:1", "meshlab_twostep:3"],
     # MeshLab's isotropic remeshing at 0.5 % of the diagonal: about 5 minutes per row on bunny.
     "remesh": ["remesh:0.005"],
+    # What a coarser level or other sections must keep reading: the issue's targets (docs/results.md,
+    # "The issue's targets"), the benchmark's noise, simplification and crop, and the modelled smoothings.
+    "kept": [
+        "noise:amplitude=0.003,relative_to=mean", "noise:amplitude=0.005,relative_to=mean",
+        "simplify:ratio=0.5", "simplify:ratio=0.7", "crop:ratio=0.3", "crop:ratio=0.7",
+        "crop:ratio=0.7+noise:amplitude=0.003,relative_to=max", "quantize:bits=8",
+        "subdivide:method=loop", "smooth:iterations=50,lam=0.03", "taubin:iterations=10",
+        "similarity+reorder",
+    ],
 }
-FIELDS = ["mesh", "bits", "trial", "attack", "attack_mrms", "ber", "log10_p", "detected", "model",
-          "control_log10_p", "control_detected", "seconds"]
+FIELDS = ["mesh", "bits", "level", "sections", "trial", "attack", "attack_mrms", "ber", "correlation", "log10_p",
+          "detected", "model", "control_log10_p", "control_detected", "slots", "seconds"]
 
 
 def log10(p):
     return -300.0 if p <= 0 else max(-300.0, math.log10(p))
 
 
-def run(meshes, groups, trials, csv_path, mesh_dir):
+def run(meshes, groups, trials, csv_path, mesh_dir, settings):
     done = set()
     if csv_path.exists():
         with csv_path.open() as handle:
             done = {(r["mesh"], r["trial"], r["attack"]) for r in csv.DictReader(handle)}
+            # One setting per CSV: rows of another level or section count would be mixed into the table.
+            handle.seek(0)
+            for r in csv.DictReader(handle):
+                if any(str(settings.get(k, r.get(k))) != str(r.get(k)) for k in ("level", "sections")):
+                    raise SystemExit(f"{csv_path} holds rows of level {r.get('level')}, sections {r.get('sections')}; "
+                                     f"give another --csv")
     new = not csv_path.exists()
     with csv_path.open("a", newline="") as handle:
         writer = csv.DictWriter(handle, FIELDS)
@@ -82,7 +99,8 @@ def run(meshes, groups, trials, csv_path, mesh_dir):
                 if not specs:
                     continue
                 key = f"unmodelled trial {trial}"
-                marked = api.embed_within_mrms(original, key, 1e-4, bits=bits)
+                marked = api.embed_within_mrms(original, key, 1e-4, bits=bits, **settings)
+                params = marked.record["params"] if "params" in marked.record else {}
                 for spec in specs:
                     started = time.perf_counter()
                     try:
@@ -93,16 +111,18 @@ def run(meshes, groups, trials, csv_path, mesh_dir):
                     except Exception as error:  # a failing attack is a row, not a crash
                         print(f"{name} {spec}: {type(error).__name__}: {error}", flush=True)
                         continue
-                    row = {"mesh": name, "bits": bits, "trial": trial, "attack": spec,
+                    row = {"mesh": name, "bits": bits, "level": params.get("level", ""),
+                           "sections": params.get("sections", ""), "trial": trial, "attack": spec,
                            # A map moves the copy away as a whole; its distortion is what is
                            # left after the detector's registration undid it.
                            "attack_mrms": metrics.mrms(marked.vertices, original.faces,
-                                                       *(report.registered_suspect if spec.startswith("affine")
+                                                       *(report.registered_suspect if spec.startswith(("affine", "similarity"))
                                                          else (v, f))),
-                           "ber": report.ber, "log10_p": log10(report.p_false_positive),
+                           "ber": report.ber, "correlation": report.correlation,
+                           "log10_p": log10(report.p_false_positive),
                            "detected": report.detected, "model": report.registration.get("model", "similarity"),
                            "control_log10_p": log10(control.p_false_positive), "control_detected": control.detected,
-                           "seconds": time.perf_counter() - started}
+                           "slots": marked.info.get("slots", ""), "seconds": time.perf_counter() - started}
                     writer.writerow(row)
                     handle.flush()
                     print(f"{name:11s} {spec:50s} mrms {row['attack_mrms']:.2e} ber {row['ber']:.3f} "
@@ -137,14 +157,17 @@ def main(argv=None):
     parser.add_argument("--csv", default="bench-out/unmodelled.csv")
     parser.add_argument("--mesh-dir", default=str(Path(__file__).resolve().parents[2] / "shared" / "meshes"))
     parser.add_argument("--table-only", action="store_true")
+    parser.add_argument("--level", type=int, help="the scheme's analysis level (default: its own)")
+    parser.add_argument("--sections", type=int, help="the scheme's section count (default: its own)")
     args = parser.parse_args(argv)
+    settings = {k: v for k, v in (("level", args.level), ("sections", args.sections)) if v is not None}
     meshes, groups = args.meshes.split(","), args.groups.split(",")
     csv_path = Path(args.csv)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
     print(f"`python benchmarks/unmodelled_attacks.py --meshes {args.meshes} --groups {args.groups} "
-          f"--trials {args.trials}`\n")
+          f"--trials {args.trials}" + "".join(f" --{k} {v}" for k, v in settings.items()) + "`\n")
     if not args.table_only:
-        run(meshes, groups, args.trials, csv_path, args.mesh_dir)
+        run(meshes, groups, args.trials, csv_path, args.mesh_dir, settings)
     table(csv_path, meshes, groups)
 
 
