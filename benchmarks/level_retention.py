@@ -17,7 +17,8 @@ Printed per attack:
 - ``resid``: RMS of ``D_c`` over RMS of ``E``, what the fit leaves of the original's own change,
   relative to the mark;
 - ``z``: ``<D_m, sign E> / |D_m|``, the self-normalised sum of all slots with the known signs (the
-  detector's slot statistic with equal weights; 1e-6 needs about 5.3 under its Hoeffding bound).
+  detector's slot statistic with equal weights; 1e-6 needs about 5.4: the verdict takes twice
+  the smaller of the bit and slot p-values, the slot one exp(-z^2 / 2) by Hoeffding).
 """
 from __future__ import annotations
 

@@ -79,9 +79,13 @@ def run(meshes, groups, trials, csv_path, mesh_dir, settings):
     if csv_path.exists():
         with csv_path.open() as handle:
             done = {(r["mesh"], r["trial"], r["attack"]) for r in csv.DictReader(handle)}
-            # One setting per CSV: rows of another level or section count would be mixed into the table.
+            # One setting per CSV: rows of another level or section count would be mixed into the table;
+            # and a CSV of an older version of this script has other columns.
             handle.seek(0)
-            for r in csv.DictReader(handle):
+            reader = csv.DictReader(handle)
+            if reader.fieldnames and reader.fieldnames != FIELDS:
+                raise SystemExit(f"{csv_path} has the columns of another version of this script; give another --csv")
+            for r in reader:
                 if any(str(settings.get(k, r.get(k))) != str(r.get(k)) for k in ("level", "sections")):
                     raise SystemExit(f"{csv_path} holds rows of level {r.get('level')}, sections {r.get('sections')}; "
                                      f"give another --csv")
