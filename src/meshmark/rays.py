@@ -142,8 +142,10 @@ class Surface:
             t = np.einsum("ij,ij->i", corners[:, 0] - origins, normal) / denominator
         return t
 
-    def _local_pairs(self, points, neighbours):
-        """(ray, triangle) pairs: every triangle around the suspect vertices nearest each point."""
+    def _local_pairs(self, points, neighbours, reach=None):
+        """(ray, triangle) pairs: every triangle around the suspect vertices nearest each point.
+        With ``reach``, points farther than ``reach`` plus the longest edge from every suspect
+        vertex get none: a triangle around any vertex lies at least that far from them."""
         if self._tree is None:
             from scipy.spatial import cKDTree
 
@@ -153,9 +155,18 @@ class Surface:
             self._incidence = (np.concatenate([[0], np.cumsum(counts)]), order // 3)
         starts, triangles = self._incidence
         k = min(neighbours, len(self.vertices))
+        owners = np.arange(len(points))
+        if reach is not None:
+            # A bounded query ends early where an unbounded one searches far (points in a
+            # cropped-off part cost ~25 times more); the others get the unbounded query's
+            # neighbours, the same as without reach.
+            bound = np.nextafter(reach + self._longest_edge, np.inf)
+            distance, _ = self._tree.query(points, k=1, distance_upper_bound=bound, workers=pool_threads())
+            owners = np.flatnonzero(np.isfinite(distance))
+            points = points[owners]
         _, nearest = self._tree.query(points, k=k, workers=pool_threads())  # one core per job under --jobs
         nearest = np.asarray(nearest).reshape(len(points), -1)
-        owner = np.repeat(np.arange(len(points)), nearest.shape[1])
+        owner = np.repeat(owners, nearest.shape[1])
         vertex = nearest.ravel()
         counts = starts[vertex + 1] - starts[vertex]
         ray = np.repeat(owner, counts)
@@ -163,12 +174,23 @@ class Surface:
         offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
         return ray, triangles[np.repeat(starts[vertex], counts) + offsets]
 
-    def _local_exact(self, centre, directions, rho, neighbours=8):
+    @cached_property
+    def _longest_edge(self):
+        """Length of the suspect's longest edge: no point of a triangle is farther from its corners."""
+        longest = 0.0
+        for i in range(3):
+            a, b = self._face_rows[i], self._face_rows[(i + 1) % 3]
+            squared = sum((np.take(row, a) - np.take(row, b)) ** 2 for row in self._coordinates)
+            longest = max(longest, float(np.max(squared, initial=0.0)))
+        return float(np.sqrt(longest))
+
+    def _local_exact(self, centre, directions, rho, neighbours=8, reach=None):
         """Double-precision intersection of each line through the centre with the triangles near
         its target, for rays embree let slip (through a vertex or an edge of the suspect).
-        Returns the ray parameter of the hit nearest the target and its triangle (NaN, -1: none)."""
+        Returns the ray parameter of the hit nearest the target and its triangle (NaN, -1: none);
+        with ``reach``, hits farther than it from the target may be left out."""
         targets = centre + directions * rho[:, None]
-        ray, triangle = self._local_pairs(targets, neighbours)
+        ray, triangle = self._local_pairs(targets, neighbours, reach)
         t = self._hits(self._terms(centre, triangle), directions[ray].T)
         inside = np.isfinite(t)
         ray, triangle, t = ray[inside], triangle[inside], t[inside]
@@ -230,7 +252,7 @@ class Surface:
         result[rest] = distance[vertex_of_target[rest]]
         return result
 
-    def cast_through(self, centre, targets, diagonal, accept=None):
+    def cast_through(self, centre, targets, diagonal, accept=None, reach=None):
         """Hits of the rays from ``centre`` through ``targets`` that lie nearest to each target.
 
         A ray aimed exactly at a vertex or an edge of the suspect can slip through it and meet
@@ -245,6 +267,10 @@ class Surface:
             Size of the model, sets the small offsets used around each target.
         accept : float, optional
             Distance from the target (model units) within which a hit needs no retry.
+        reach : float, optional
+            Distance from the target beyond which a hit is of no use to the caller: the retry
+            skips targets that no triangle comes that close to (a cropped-off part), whose
+            search for near triangles costs most, keeping the hit embree gave them.
 
         Returns
         -------
@@ -286,7 +312,7 @@ class Surface:
         for chunk in np.array_split(retry, max(1, len(retry) // _RAY_CHUNK)):
             if not len(chunk):
                 continue
-            along, found = self._local_exact(centre, directions[chunk], rho[chunk])
+            along, found = self._local_exact(centre, directions[chunk], rho[chunk], reach=reach)
             gap = np.abs(along - rho[chunk])
             better = (found >= 0) & ~(gap >= best[chunk])
             index = chunk[better]

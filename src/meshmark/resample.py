@@ -163,7 +163,9 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
         distance = surface.fan_hits(layout.centre, targets, read)
     retry = ~(np.abs(distance - layout.rho[read]) <= accept)
     if retry.any():
-        distance[retry] = surface.cast_through(layout.centre, targets[retry], layout.diagonal, accept=accept)
+        # Hits farther than MAX_DEVIATION are never valid (below): no retry needs to find them.
+        distance[retry] = surface.cast_through(layout.centre, targets[retry], layout.diagonal, accept=accept,
+                                               reach=MAX_DEVIATION * layout.diagonal)
     del targets  # (k, 3): not held through the rest
     deviation = np.full(layout.n, np.nan)
     deviation[read] = distance
