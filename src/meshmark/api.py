@@ -558,122 +558,128 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     timing["load"] = time.perf_counter() - started
     # What the scheme needs of the original alone (bnbw: the layout, readable vertices, first
     # smoothing step) is made on a second core while the suspect is registered.
-    ahead = None
+    ahead, stop = None, threading.Event()
     if layout is None and welded is not None and second_core():
         pool = ThreadPoolExecutor(1)
         ahead = pool.submit(chosen.prepare_original, welded.vertices, welded.faces, params)
-        pool.shutdown(wait=False)  # the task runs to its end, then its thread exits
-
-    started = time.perf_counter()
-    step("register")
-    if not bbox_extents(suspect_mesh.vertices).any():
-        raise MeshFileError(suspect_mesh.name, "has no extent: all its vertices coincide")
-    poses = chosen.suspect_poses(
-        suspect_mesh.vertices, suspect_mesh.faces, original_mesh.vertices if original_mesh else None,
-        original_mesh.faces if original_mesh else None, welded, registration=registration)
-    timing["register"] = time.perf_counter() - started
-    if ahead is not None:
+        if suspect_mesh.faces is not original_mesh.faces:  # another connectivity (equal faces are one array)
+            # Then, on the same thread, what such a suspect may need (bnbw: the smoothing fields
+            # along the rays); resampling stops it once it knows, and so does the end of detect.
+            pool.submit(lambda: chosen.prepare_ahead(ahead.result(), detector, stop))
+        pool.shutdown(wait=False)  # the tasks run to their end, then the thread exits
+    try:
         started = time.perf_counter()
-        try:
-            layout = ahead.result()
-        except ParameterError as error:  # as extract's below: the parameters are the record's
-            raise ParameterError(f"{where or suspect_mesh.name}: {error}") from None
-        timing["prepare_wait"] = time.perf_counter() - started
+        step("register")
+        if not bbox_extents(suspect_mesh.vertices).any():
+            raise MeshFileError(suspect_mesh.name, "has no extent: all its vertices coincide")
+        poses = chosen.suspect_poses(
+            suspect_mesh.vertices, suspect_mesh.faces, original_mesh.vertices if original_mesh else None,
+            original_mesh.faces if original_mesh else None, welded, registration=registration)
+        timing["register"] = time.perf_counter() - started
+        if ahead is not None:
+            started = time.perf_counter()
+            try:
+                layout = ahead.result()
+            except ParameterError as error:  # as extract's below: the parameters are the record's
+                raise ParameterError(f"{where or suspect_mesh.name}: {error}") from None
+            timing["prepare_wait"] = time.perf_counter() - started
 
-    started = time.perf_counter()
-    step("resample and decode")
+        started = time.perf_counter()
+        step("resample and decode")
 
-    def read(pose):
-        """Extract and decide one pose of the suspect."""
-        pose_vertices, pose_faces, _, seams_cancelled = pose
-        try:
-            extraction = chosen.extract(pose_vertices, pose_faces,
-                                        welded.vertices if welded else None, welded.faces if welded else None,
-                                        key, n_bits, params, expected_bits=expected, options=detector,
-                                        **({"layout": layout} if layout is not None else {}))
-        except ParameterError as error:  # the parameters are the record's: name it (or the suspect)
-            raise ParameterError(f"{where or suspect_mesh.name}: {error}") from None
-        if seams_cancelled is not None:
-            extraction.findings.setdefault("smoothing_cancelled", {})["file vertices"] = seams_cancelled
+        def read(pose):
+            """Extract and decide one pose of the suspect."""
+            pose_vertices, pose_faces, _, seams_cancelled = pose
+            try:
+                extraction = chosen.extract(pose_vertices, pose_faces,
+                                            welded.vertices if welded else None, welded.faces if welded else None,
+                                            key, n_bits, params, expected_bits=expected, options=detector,
+                                            **({"layout": layout} if layout is not None else {}))
+            except ParameterError as error:  # the parameters are the record's: name it (or the suspect)
+                raise ParameterError(f"{where or suspect_mesh.name}: {error}") from None
+            if seams_cancelled is not None:
+                extraction.findings.setdefault("smoothing_cancelled", {})["file vertices"] = seams_cancelled
+            bits = extraction.bits
+            pose_notes = []
+            decoded_message = message_ok = message_verified = None
+            if kind == "key":
+                decision = statistics.decide(bits, expected, extraction.terms, false_alarm / len(poses))
+                if message is not None:
+                    pose_notes.append("the copy carries a key payload, not a message; --message was not checked")
+            else:
+                # Whether the mark is there is decided on the pilot alone: the exact bound holds
+                # whatever the message, and whether or not it can be read.
+                pilot = payloads.key_bits(key, channels.pilot).bits
+                terms = decoding.evidence_terms(extraction.unit_evidence, extraction.bit_of_unit, pilot,
+                                                channels.pilot_slice)
+                decision = statistics.decide(bits[channels.pilot_slice], pilot, terms, false_alarm / len(poses))
+                decoded_message, message_ok = payloads.read_message(key, extraction.scores, channels)
+                if message_ok:
+                    # A message whose keyed tag checks is evidence of its own: by chance 2^-32.
+                    decision = statistics.either(decision, 2.0 ** -payloads.TAG_BITS, false_alarm / len(poses))
+                if message is not None:
+                    message_verified, message_ok, note = _verify_message(key, message, decoded_message, message_ok,
+                                                                         extraction.scores, channels, false_alarm)
+                    pose_notes += [note] if note else []
+            return extraction, decision, decoded_message, message_ok, message_verified, pose_notes
+
+        # A symmetric original fits the suspect in several poses and only one carries the mark: each
+        # is read at false_alarm / poses and the best one's p-value is multiplied by their number
+        # (Bonferroni), so the bound holds whichever pose the registration put first.
+        readings = []
+        for pose in poses:
+            readings.append(read(pose))
+            if len(poses) > 1 and readings[-1][1].detected:
+                break  # every pose counts in the correction, read or not: the bound holds either way
+        best = min(range(len(readings)), key=lambda k: readings[k][1].p_value)
+        extraction, decision, decoded_message, message_ok, message_verified, pose_notes = readings[best]
+        suspect_vertices, suspect_faces, reg_report, _ = poses[best]
+        notes += pose_notes
+        if len(poses) > 1:
+            p_value = min(1.0, len(poses) * decision.p_value)
+            decision = statistics.Decision(bool(p_value <= false_alarm), p_value, decision.correlation, decision.ber,
+                                           decision.p_bits, decision.p_slots, decision.z)
+            reg_report = {**reg_report, "symmetric_poses": len(poses), "symmetric_poses_read": len(readings)}
         bits = extraction.bits
-        pose_notes = []
-        decoded_message = message_ok = message_verified = None
-        if kind == "key":
-            decision = statistics.decide(bits, expected, extraction.terms, false_alarm / len(poses))
-            if message is not None:
-                pose_notes.append("the copy carries a key payload, not a message; --message was not checked")
-        else:
-            # Whether the mark is there is decided on the pilot alone: the exact bound holds
-            # whatever the message, and whether or not it can be read.
-            pilot = payloads.key_bits(key, channels.pilot).bits
-            terms = decoding.evidence_terms(extraction.unit_evidence, extraction.bit_of_unit, pilot,
-                                            channels.pilot_slice)
-            decision = statistics.decide(bits[channels.pilot_slice], pilot, terms, false_alarm / len(poses))
-            decoded_message, message_ok = payloads.read_message(key, extraction.scores, channels)
-            if message_ok:
-                # A message whose keyed tag checks is evidence of its own: by chance 2^-32.
-                decision = statistics.either(decision, 2.0 ** -payloads.TAG_BITS, false_alarm / len(poses))
-            if message is not None:
-                message_verified, message_ok, note = _verify_message(key, message, decoded_message, message_ok,
-                                                                     extraction.scores, channels, false_alarm)
-                pose_notes += [note] if note else []
-        return extraction, decision, decoded_message, message_ok, message_verified, pose_notes
-
-    # A symmetric original fits the suspect in several poses and only one carries the mark: each
-    # is read at false_alarm / poses and the best one's p-value is multiplied by their number
-    # (Bonferroni), so the bound holds whichever pose the registration put first.
-    readings = []
-    for pose in poses:
-        readings.append(read(pose))
-        if len(poses) > 1 and readings[-1][1].detected:
-            break  # every pose counts in the correction, read or not: the bound holds either way
-    best = min(range(len(readings)), key=lambda k: readings[k][1].p_value)
-    extraction, decision, decoded_message, message_ok, message_verified, pose_notes = readings[best]
-    suspect_vertices, suspect_faces, reg_report, _ = poses[best]
-    notes += pose_notes
-    if len(poses) > 1:
-        p_value = min(1.0, len(poses) * decision.p_value)
-        decision = statistics.Decision(bool(p_value <= false_alarm), p_value, decision.correlation, decision.ber,
-                                       decision.p_bits, decision.p_slots, decision.z)
-        reg_report = {**reg_report, "symmetric_poses": len(poses), "symmetric_poses_read": len(readings)}
-    bits = extraction.bits
-    timing.update({f"extract_{k}": v for k, v in extraction.timing.items()})
-    scores = tamper.scores(extraction.vertex_deviation, extraction.tolerance)
-    readable = extraction.readable
-    # A non-blind scheme reads the welded original's vertices: give every file vertex its score.
-    on_original = welded is not None and not chosen.blind
-    timing["total"] = sum(v for k, v in timing.items() if k != "total")
-    return Detection(
-        detected=decision.detected,
-        correlation=decision.correlation,
-        ber=decision.ber,
-        p_false_positive=decision.p_value,
-        evidence={"p_bits": decision.p_bits, "p_slots": decision.p_slots, "z": decision.z, **extraction.findings},
-        threshold=statistics.threshold(n_bits, false_alarm),
-        message=decoded_message,
-        message_ok=message_ok,
-        message_verified=message_verified,
-        bits=bits,
-        expected_bits=expected,
-        tampered_fraction=tamper.tampered_fraction(extraction.vertex_deviation, extraction.tolerance),
-        vertex_tamper=scores[welded.inverse] if on_original else scores,
-        sections=extraction.sections,
-        registration=reg_report,
-        readable_fraction=float(readable.sum() / max(len(readable), 1)),
-        warnings=notes,
-        timing=timing,
-        original=original_mesh if on_original else suspect_mesh,
-        suspect=suspect_mesh,
-        scheme=chosen.name,
-        blind=chosen.blind,
-        bit_scores=extraction.scores,
-        vertex_deviation=extraction.vertex_deviation[welded.inverse] if on_original else extraction.vertex_deviation,
-        tolerance=extraction.tolerance,
-        registered_suspect=(suspect_vertices, suspect_faces),
-        record=record,
-        record_source=where,
-        key_fingerprint=key.fingerprint(),
-    )
+        timing.update({f"extract_{k}": v for k, v in extraction.timing.items()})
+        scores = tamper.scores(extraction.vertex_deviation, extraction.tolerance)
+        readable = extraction.readable
+        # A non-blind scheme reads the welded original's vertices: give every file vertex its score.
+        on_original = welded is not None and not chosen.blind
+        timing["total"] = sum(v for k, v in timing.items() if k != "total")
+        return Detection(
+            detected=decision.detected,
+            correlation=decision.correlation,
+            ber=decision.ber,
+            p_false_positive=decision.p_value,
+            evidence={"p_bits": decision.p_bits, "p_slots": decision.p_slots, "z": decision.z, **extraction.findings},
+            threshold=statistics.threshold(n_bits, false_alarm),
+            message=decoded_message,
+            message_ok=message_ok,
+            message_verified=message_verified,
+            bits=bits,
+            expected_bits=expected,
+            tampered_fraction=tamper.tampered_fraction(extraction.vertex_deviation, extraction.tolerance),
+            vertex_tamper=scores[welded.inverse] if on_original else scores,
+            sections=extraction.sections,
+            registration=reg_report,
+            readable_fraction=float(readable.sum() / max(len(readable), 1)),
+            warnings=notes,
+            timing=timing,
+            original=original_mesh if on_original else suspect_mesh,
+            suspect=suspect_mesh,
+            scheme=chosen.name,
+            blind=chosen.blind,
+            bit_scores=extraction.scores,
+            vertex_deviation=extraction.vertex_deviation[welded.inverse] if on_original else extraction.vertex_deviation,
+            tolerance=extraction.tolerance,
+            registered_suspect=(suspect_vertices, suspect_faces),
+            record=record,
+            record_source=where,
+            key_fingerprint=key.fingerprint(),
+        )
+    finally:
+        stop.set()  # anything made ahead is needed no more
 
 
 def _record_is_beside(where, mesh):

@@ -13,6 +13,7 @@ as shipped; ``benchmarks/detector_ablation.py`` measures each stage by turning i
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
-from .smoothing import cancel_along_rays, cancel_smoothing
+from .smoothing import cancel_along_rays, cancel_smoothing, ray_fields
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -32,6 +33,7 @@ MAX_DEVIATION = 0.01
 OUTLIER_FACTOR = 10.0
 ROUNDING = 1e-12
 _FACE_CHUNK = 8_192
+_FIELDS_GUARD = threading.Lock()  # makes each layout's lock for its fields once
 
 
 @dataclass(frozen=True)
@@ -182,8 +184,12 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     rays = layout.rays
     normals = layout.vertex_normals.T  # the same values, built once for readable_vertices
     fit = (cancel_along_rays(deviation, valid, layout.vertices, layout.faces, rays, normals,
-                             walks=lambda: layout.walks, step=layout.first_step)
+                             walks=lambda: layout.walks, step=layout.first_step,
+                             fields=lambda: smoothing_fields(layout))
            if options.cancel_along_rays else None)
+    stop = layout.__dict__.get("_fields_stop")
+    if stop is not None:  # fields made ahead for this suspect (api.detect) are needed no more
+        stop.set()
     if fit is not None and fit.applied:
         deviation, cancelled["rays"] = fit.deviation, fit.explained
     # Deviations at the level of float rounding are no evidence: an exact copy of the
@@ -210,6 +216,26 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
                 "resample": readable_done - started + time.perf_counter() - smoothed},
         cancelled=cancelled,
     )
+
+
+def smoothing_fields(layout, stop=None):
+    """:func:`meshmark.smoothing.ray_fields` of the layout's original on its readable vertices, as
+    ``(rows, table)`` for ``cancel_along_rays``: made once per layout and kept, by whichever thread
+    asks first (detection may make them ahead, on the thread that prepared the layout, while it
+    registers and resamples a suspect of another connectivity; ``stop`` then ends that early,
+    and None is returned). Another thread asking meanwhile waits for them."""
+    with _FIELDS_GUARD:
+        lock = layout.__dict__.setdefault("_fields_lock", threading.Lock())
+    with lock:
+        made = layout.__dict__.get("_fields")
+        if made is None and not (stop is not None and stop.is_set()):
+            rows = np.flatnonzero(readable_vertices(layout))
+            # Made ahead, on one thread: the suspect's registration has the other core.
+            table = ray_fields(layout.walks, layout.vertices, layout.rays, layout.vertex_normals.T, rows,
+                               stop=stop, threads=stop is None)
+            if table is not None:
+                made = layout._fields = (rows, table)
+        return made
 
 
 def noise_weights(details, slot_bounds, half_width, floor=1.0):

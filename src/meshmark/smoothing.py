@@ -293,6 +293,79 @@ def _smoothings(walks, original):
             yield smoothed - original
 
 
+def ray_fields(walks, original, rays, normals, rows, stop=None, threads=True):
+    """The smoothing columns of :func:`cancel_along_rays` on the vertices ``rows`` (indices; the
+    ones whose deviation may be measured), all of them depending on the original alone: row k of
+    the ``(len(walks) * len(POWERS), len(rows))`` result is the change of the distance along each
+    ray that the k-th change of :func:`_smoothings` makes, bit for bit.
+
+    The products are made with the vertices in a locality order (:func:`_locality_order`), where
+    each row's neighbours are near it in memory: a product of a million-vertex walk then takes
+    about half the time. Each row keeps its entries in their order, so every sum is the walk's.
+    ``stop`` (a ``threading.Event``), once set, ends the work early: None is returned. With
+    ``threads`` each walk is on a thread of its own (:func:`_on_threads`)."""
+    original = np.asarray(original, dtype=float)
+    rows = np.asarray(rows, dtype=np.int64)
+    order = _locality_order(original)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    start = original[order]
+    with np.errstate(divide="ignore", invalid="ignore"):  # rays beside their surface are never measured
+        along = _along(rays[order], normals[order])
+    wanted = rank[rows]
+
+    def fields(walk):
+        ordered, out = _reordered(walk, order, rank), []
+        power, smoothed = 0, start
+        for target in POWERS:
+            while power < target:
+                if stop is not None and stop.is_set():
+                    return None
+                smoothed, power = ordered @ smoothed, power + 1
+            out.append(np.einsum("ij,ij->i", smoothed - start, along)[wanted])
+        return out
+
+    tasks = [lambda walk=walk: fields(walk) for walk in walks]
+    made = _on_threads(tasks) if threads else [task() for task in tasks]
+    if any(columns is None for columns in made):
+        return None
+    return np.array([values for columns in made for values in columns])
+
+
+def _locality_order(vertices):
+    """An order of the vertices along a Morton (Z-order) curve of a 1024^3 grid over their box:
+    vertices near each other in space are mostly near each other in the order."""
+    vertices = np.asarray(vertices, dtype=float)
+    if len(vertices) == 0:
+        return np.zeros(0, dtype=np.int64)
+    low, size = vertices.min(axis=0), float(np.max(np.ptp(vertices, axis=0)))
+    cells = np.clip((vertices - low) * (1023.0 / size if size > 0 else 0.0), 0, 1023).astype(np.int64)
+    code = np.zeros(len(vertices), dtype=np.int64)
+    for axis in range(3):
+        x = cells[:, axis]
+        x = (x | (x << 16)) & 0x30000FF
+        x = (x | (x << 8)) & 0x300F00F
+        x = (x | (x << 4)) & 0x30C30C3
+        x = (x | (x << 2)) & 0x9249249
+        code |= x << axis
+    return np.argsort(code, kind="stable")
+
+
+def _reordered(walk, order, rank):
+    """``walk`` with its rows and columns in ``order`` (``rank`` its inverse): rows taken in that
+    order, column indices renamed, each row's entries left in their order (so its products sum
+    exactly as the walk's do)."""
+    walk = walk.tocsr()
+    lengths = np.diff(walk.indptr)[order]
+    indptr = np.concatenate([[0], np.cumsum(lengths)])
+    # Positions of each taken row's entries, row by row.
+    entries = np.repeat(walk.indptr[order] - indptr[:-1], lengths) + np.arange(indptr[-1])
+    reordered = scipy.sparse.csr_matrix((walk.data[entries], rank[walk.indices[entries]].astype(walk.indices.dtype),
+                                         indptr.astype(walk.indptr.dtype)), shape=walk.shape)
+    reordered.has_sorted_indices = False  # renamed columns are out of order; the product does not mind
+    return reordered
+
+
 def _lazy(walk):
     """(I + walk) / 2: the same smoothing family with a spectrum in [0, 1], so powers decay
     instead of oscillating."""
@@ -334,7 +407,8 @@ class RayCancellation:
     explained: float
 
 
-def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None, reweight=True):
+def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None, reweight=True,
+                      fields=None):
     """Take the smoothing of the original out of deviations measured along rays.
 
     Works for any suspect, whatever its connectivity: the fit is made on what detection
@@ -362,6 +436,10 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     reweight : bool
         Fit a second time with each ray weighted by the inverse of the first fit's local
         squared residual, as :func:`cancel_smoothing` does.
+    fields : callable, optional
+        Called only if the suspect looks smoothed: ``(rows, table)``, :func:`ray_fields` of the
+        original on the sorted vertex indices ``rows`` (every ``known`` vertex among them), made
+        once per original; or None to have them made here.
 
     Returns
     -------
@@ -385,12 +463,22 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     def field(displacement):
         return np.einsum("ij,ij->i", displacement[known], along)
 
+    made = fields() if fields is not None else None
     walks = _walks(walks, original, faces)
     columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
     columns += [along[:, axis] for axis in range(3)]  # translation
-    columns += _smoothing_columns(walks, original, field)
+    if made is not None:
+        rows, table = made
+        position = np.searchsorted(rows, np.flatnonzero(known))
+        columns += list(table[:, position])
+    else:
+        columns += _smoothing_columns(walks, original, field)
     design = np.stack(columns, axis=1)
-    coefficients, *_ = np.linalg.lstsq(design, measured, rcond=None)
+    del columns, made
+    # 28 coefficients need far fewer rows than a million: fitted on an even stride of them (as
+    # cancel_smoothing's), the fit is taken out of every row.
+    stride = max(1, -(-len(measured) // FIT_VERTICES))
+    coefficients, *_ = np.linalg.lstsq(design[::stride], measured[::stride], rcond=None)
     residual = measured - design @ coefficients
     explained = 1.0 - float(residual @ residual) / total
     if explained < MIN_EXPLAINED:
@@ -402,8 +490,8 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     # Fitted again with the rows weighted down where the first fit left most (as on the vertices).
     squared = np.zeros(len(original))
     squared[known] = residual**2
-    root = _row_weights(_local_level(squared, known, walks[0])[known])
-    coefficients, *_ = np.linalg.lstsq(design * root[:, None], measured * root, rcond=None)
+    root = _row_weights(_local_level(squared, known, walks[0])[known])[::stride]
+    coefficients, *_ = np.linalg.lstsq(design[::stride] * root[:, None], measured[::stride] * root, rcond=None)
     residual = measured - design @ coefficients
     out = deviation.copy()
     out[known] = residual

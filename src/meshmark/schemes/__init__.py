@@ -149,6 +149,13 @@ class Scheme(abc.ABC):
         None (the default) when the scheme makes nothing ahead."""
         return None
 
+    def prepare_ahead(self, prepared, options, stop):
+        """What ``extract`` may need of the original for a suspect that does not keep its
+        connectivity, made on the same second thread just after :meth:`prepare_original`
+        (``prepared`` is what it returned) while the suspect is registered and resampled;
+        ``options`` are the detector options, and the work ends early once ``stop`` (a
+        ``threading.Event``) is set. Nothing (the default) when the scheme makes nothing ahead."""
+
     def read_back_options(self):
         """Detector options for reading the scheme's own output back exactly as it was written
         (nothing was done to it, so stages that undo attacks can be left out): None for the

@@ -23,7 +23,7 @@ from ..decoding import matched_filter
 from ..errors import ParameterError
 from ..layout import Layout, check_int
 from ..modulation import MODES, PAPER_ALPHA, filter_weights, pattern, slot_assignment
-from ..resample import DetectorOptions, readable_vertices, resample
+from ..resample import DetectorOptions, readable_vertices, resample, smoothing_fields
 from ..suspect import prepare_suspect, suspect_poses
 from ..synthesis import displaced, norm_change
 from ..tamper import section_evidence, vertex_deviation
@@ -124,6 +124,16 @@ class BNBWScheme(Scheme):
         readable_vertices(layout)
         layout.first_step  # noqa: B018 (made and kept)
         return layout
+
+    def prepare_ahead(self, prepared, options, stop):
+        """For a suspect of another connectivity: the smoothing fields along the original's rays
+        (:func:`meshmark.resample.smoothing_fields`), needed if the suspect looks smoothed after
+        resampling, several seconds at 10^6 vertices. Resampling sets ``stop`` once it has its
+        answer (the fields are then made or not needed)."""
+        if prepared is None or not (options or DetectorOptions()).cancel_along_rays:
+            return
+        prepared._fields_stop = stop
+        smoothing_fields(prepared, stop)
 
     def embed(self, vertices, faces, key, bits, **params):
         params = self._resolve(params)
