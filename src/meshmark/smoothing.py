@@ -77,6 +77,12 @@ def cotangent(vertices, faces):
     Negative weights (opposite angles summing past 180 degrees) are clipped to zero, so the
     operator stays an averaging one; vertices without a positive weight map to themselves.
     """
+    return _row_normalised(_cotangent_weights(vertices, faces))
+
+
+def _cotangent_weights(vertices, faces):
+    """The clipped cotangent weight of each directed edge, (n, n) CSR with sorted indices and
+    duplicates summed (zero weights kept)."""
     vertices = np.asarray(vertices, dtype=float)
     faces = np.asarray(faces, dtype=np.int64)
     n = len(vertices)
@@ -93,8 +99,7 @@ def cotangent(vertices, faces):
         cols += [j, i]
         weights += [cot, cot]
     weights = np.maximum(np.concatenate(weights), 0.0)
-    matrix = scipy.sparse.csr_matrix((weights, (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
-    return _row_normalised(matrix)
+    return scipy.sparse.csr_matrix((weights, (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
 
 def _row_normalised(matrix):
@@ -120,8 +125,59 @@ class Cancellation:
 
 def lazy_walks(vertices, faces):
     """The two smoothing families the fits use: ``(I + P) / 2`` for the uniform and the
-    cotangent averaging operator ``P`` (build once per original, reuse for every suspect)."""
-    return _on_threads([lambda: _lazy(umbrella(len(vertices), faces)), lambda: _lazy(cotangent(vertices, faces))])
+    cotangent averaging operator ``P`` (build once per original, reuse for every suspect).
+
+    Both are made from one sparse matrix of the faces' directed edges (the cotangent weights'
+    own), whose pattern the uniform operator shares, with the arithmetic of
+    ``_lazy(umbrella(...))`` and ``_lazy(cotangent(...))``: the same matrices, bit for bit."""
+    vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    if len(faces) == 0:
+        return [_lazy(umbrella(n, faces)), _lazy(cotangent(vertices, faces))]
+    weights = _cotangent_weights(vertices, faces)
+    rows = np.repeat(np.arange(n), np.diff(weights.indptr))
+    cols = weights.indices
+    # Uniform: each edge once, no self-loops (a degenerate face's), all of weight 1.
+    uniform = rows != cols
+    return [_lazy_of(n, rows[uniform], cols[uniform], np.ones(int(uniform.sum()))),
+            _lazy_of(n, rows, cols, weights.data)]
+
+
+def _lazy_of(n, rows, cols, values):
+    """``_lazy(_row_normalised(M))`` for the (n, n) matrix ``M`` of entries ``values`` at the
+    sorted, distinct ``(rows, cols)``, explicit zeros included, with scipy's arithmetic: row sums
+    by scipy, zero products dropped as its sparse products drop them, entries in column order."""
+    matrix = scipy.sparse.csr_matrix((values, cols, np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])),
+                                     shape=(n, n))
+    matrix.has_sorted_indices = True
+    degree = np.asarray(matrix.sum(axis=1)).ravel()
+    isolated = ~(degree > 0)
+    inverse = np.where(isolated, 0.0, 1.0 / np.where(isolated, 1.0, degree))
+    walk = inverse[rows] * values
+    off = (walk != 0) & (rows != cols)
+    # The diagonal: 1 (the identity) plus the walk's own entry there, if any.
+    diagonal = np.zeros(n)
+    own = (walk != 0) & (rows == cols)
+    diagonal[rows[own]] = walk[own]
+    diagonal = np.where(isolated, diagonal + 1.0, diagonal)  # diags(isolated) added to the walk
+    present = isolated.copy()
+    present[rows[own]] = True
+    diagonal = np.where(present, 1.0 + diagonal, 1.0)
+    rows, cols, walk = rows[off], cols[off], walk[off]
+    # Each row's diagonal goes after its entries left of it: position = entry index + row.
+    before = np.bincount(rows[cols < rows], minlength=n)
+    counts = np.bincount(rows, minlength=n)
+    indptr = np.concatenate([[0], np.cumsum(counts + 1)])
+    size = indptr[-1]
+    data, indices = np.empty(size), np.empty(size, dtype=np.int32 if n < 2**31 else np.int64)
+    slot = np.arange(len(rows)) + rows + (cols > rows)
+    data[slot], indices[slot] = 0.5 * (0.0 + walk), cols
+    place = indptr[:-1] + before
+    data[place], indices[place] = 0.5 * diagonal, np.arange(n)
+    lazy = scipy.sparse.csr_matrix((data, indices, indptr), shape=(n, n))
+    lazy.has_sorted_indices = True
+    return lazy
 
 
 def _on_threads(tasks):
