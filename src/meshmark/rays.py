@@ -79,9 +79,6 @@ class Surface:
         """The vertices shifted by `origin`, float64, (n, 3)."""
         return self._given - self.origin
 
-    def _corners(self, triangle):
-        return self.vertices[self.faces[triangle]]
-
     @cached_property
     def _coordinates(self):
         # One row per axis, (3, n), and one row per corner, (3, m): gathers and arithmetic on
@@ -134,12 +131,15 @@ class Surface:
         return result["primID"].astype(np.int64)
 
     def _exact_distance(self, origins, directions, triangle):
-        """Ray parameter of the hit on the plane of ``triangle``, in float64."""
-        corners = self._corners(triangle)
-        normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        """Ray parameter of the hit on the plane of ``triangle``, in float64 (``origins`` and
+        ``directions`` (k, 3)). The corners are gathered from contiguous coordinate rows and
+        crossed as (3, k) rows (the arithmetic of ``np.cross``), several times faster than
+        from (n, 3) rows; the dot products stay einsum's (its order of summing)."""
+        a, b, c = (np.take(self._coordinates, np.take(self._face_rows[k], triangle), axis=1) for k in range(3))
+        normal = np.ascontiguousarray(cross(b - a, c - a).T)
         denominator = np.einsum("ij,ij->i", directions, normal)
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.einsum("ij,ij->i", corners[:, 0] - origins, normal) / denominator
+            t = np.einsum("ij,ij->i", np.ascontiguousarray(a.T) - origins, normal) / denominator
         return t
 
     def _local_pairs(self, points, neighbours, reach=None):
@@ -149,10 +149,15 @@ class Surface:
         if self._tree is None:
             from scipy.spatial import cKDTree
 
+            import scipy.sparse
+
             self._tree = cKDTree(self.vertices)
-            order = np.argsort(self.faces.ravel(), kind="stable")
-            counts = np.bincount(self.faces.ravel(), minlength=len(self.vertices))
-            self._incidence = (np.concatenate([[0], np.cumsum(counts)]), order // 3)
+            # Each vertex's corners in face order: a CSR matrix of the corners by vertex is a
+            # stable counting sort (what a stable argsort gives, in a fraction of its time).
+            flat = self.faces.ravel()
+            incidence = scipy.sparse.csr_matrix((np.ones(len(flat), dtype=np.int8), (flat, np.arange(len(flat)))),
+                                                shape=(len(self.vertices), len(flat)))
+            self._incidence = (incidence.indptr.astype(np.int64), incidence.indices // 3)
         starts, triangles = self._incidence
         k = min(neighbours, len(self.vertices))
         owners = np.arange(len(points))
