@@ -5,6 +5,9 @@ its workers must not each start a thread per core as well: it sets ``MESHMARK_TH
 divided by workers) for them, as it sets ``OMP_NUM_THREADS`` and the like for BLAS and OpenMP.
 """
 import os
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 VARIABLE = "MESHMARK_THREADS"
 
@@ -28,3 +31,26 @@ def pool_threads() -> int:
     except ValueError:
         return -1
     return threads if threads >= 1 else -1
+
+
+def on_threads(tasks):
+    """The results of ``tasks`` (callables), in order, each on a thread of its own when the
+    process may use more than one core (:func:`second_core`): for work that releases the GIL
+    (scipy's sparse products, numpy's arithmetic), each task computing what it would alone."""
+    if len(tasks) < 2 or not second_core():
+        return [task() for task in tasks]
+    with ThreadPoolExecutor(len(tasks)) as pool:
+        return [future.result() for future in [pool.submit(task) for task in tasks]]
+
+
+def lower_priority(step=10):
+    """Lower the calling thread's scheduling priority by ``step`` nice levels, so that work made
+    ahead, which may turn out not to be needed, leaves the cores to the work that is. On Linux
+    only, where each thread has a nice value of its own; elsewhere nothing is done."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        thread = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, thread, min(19, os.getpriority(os.PRIO_PROCESS, thread) + step))
+    except (AttributeError, OSError):
+        pass

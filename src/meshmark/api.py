@@ -562,11 +562,13 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     if layout is None and welded is not None and second_core():
         pool = ThreadPoolExecutor(1)
         ahead = pool.submit(chosen.prepare_original, welded.vertices, welded.faces, params)
+        pool.shutdown(wait=False)  # the task runs to its end, then its thread exits
         if suspect_mesh.faces is not original_mesh.faces:  # another connectivity (equal faces are one array)
-            # Then, on the same thread, what such a suspect may need (bnbw: the smoothing fields
-            # along the rays); resampling stops it once it knows, and so does the end of detect.
-            pool.submit(lambda: chosen.prepare_ahead(ahead.result(), detector, stop))
-        pool.shutdown(wait=False)  # the tasks run to their end, then the thread exits
+            # Then what such a suspect may need (bnbw: the smoothing fields along the rays), at
+            # a low priority; resampling stops it once it knows, and so does the end of detect.
+            # A daemon: a process that has its answer does not wait for work made in case.
+            threading.Thread(target=_prepare_ahead, args=(chosen, ahead, detector, stop), daemon=True,
+                             name="meshmark-ahead").start()
     try:
         started = time.perf_counter()
         step("register")
@@ -680,6 +682,14 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
         )
     finally:
         stop.set()  # anything made ahead is needed no more
+
+
+def _prepare_ahead(scheme, ahead, detector, stop):
+    try:
+        prepared = ahead.result()
+    except Exception:  # noqa: BLE001 (detection reports the error itself)
+        return
+    scheme.prepare_ahead(prepared, detector, stop)
 
 
 def _record_is_beside(where, mesh):

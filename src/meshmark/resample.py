@@ -21,7 +21,8 @@ import numpy as np
 
 from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
-from .smoothing import cancel_along_rays, cancel_smoothing, ray_fields
+from ._threads import lower_priority, on_threads
+from .smoothing import cancel_along_rays, cancel_smoothing, lazy_walks, ray_fields
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -33,7 +34,7 @@ MAX_DEVIATION = 0.01
 OUTLIER_FACTOR = 10.0
 ROUNDING = 1e-12
 _FACE_CHUNK = 8_192
-_FIELDS_GUARD = threading.Lock()  # makes each layout's lock for its fields once
+_FIELDS_GUARD = threading.Lock()  # makes each layout's _Once once
 
 
 @dataclass(frozen=True)
@@ -150,7 +151,7 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     # connectivity, else along the rays after resampling (shares of the change, by stage).
     cancelled = {}
     if same_connectivity and options.cancel_on_vertices:
-        fit = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces, walks=lambda: layout.walks, step=layout.first_step)
+        fit = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces, walks=lambda: _layout_walks(layout), step=layout.first_step)
         if fit.applied:
             suspect_vertices, cancelled["vertices"] = fit.vertices, fit.explained
     smoothed = time.perf_counter()
@@ -185,7 +186,7 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     rays = layout.rays
     normals = layout.vertex_normals.T  # the same values, built once for readable_vertices
     fit = (cancel_along_rays(deviation, valid, layout.vertices, layout.faces, rays, normals,
-                             walks=lambda: layout.walks, step=layout.first_step,
+                             walks=lambda: _layout_walks(layout), step=layout.first_step,
                              fields=lambda: smoothing_fields(layout))
            if options.cancel_along_rays else None)
     stop = layout.__dict__.get("_fields_stop")
@@ -221,22 +222,99 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
 
 def smoothing_fields(layout, stop=None):
     """:func:`meshmark.smoothing.ray_fields` of the layout's original on its readable vertices, as
-    ``(rows, table)`` for ``cancel_along_rays``: made once per layout and kept, by whichever thread
-    asks first (detection may make them ahead, on the thread that prepared the layout, while it
-    registers and resamples a suspect of another connectivity; ``stop`` then ends that early,
-    and None is returned). Another thread asking meanwhile waits for them."""
+    ``(rows, tables)`` (one table per walk) for ``cancel_along_rays``, made once per layout.
+
+    Detection may make them ahead (``stop`` given), at a low priority, on the thread that
+    prepared the layout, while it registers and resamples a suspect of another connectivity;
+    ``stop``, once set, ends that early and None is returned. Each part (the walks, each walk's
+    table) is made by the first thread to ask for it; a resampling that needs a part still being
+    made ahead stops that and makes the part itself (a thread of low priority may be slow to
+    end), each walk's table on a core of its own."""
+    if stop is not None:
+        lower_priority()  # made in case: the suspect's registration and resampling come first
+        if stop.is_set():
+            return None
+    else:
+        ahead = layout.__dict__.get("_fields_stop")
+        if ahead is not None:
+            ahead.set()
+    once = _made_once(layout)
+    waits = stop is not None  # the thread making ahead waits for the resampling, not the other way
+    walks = once.get("walks", lambda: _walks_of(layout), wait=waits)
+    rows = np.flatnonzero(readable_vertices(layout))
+    normals = layout.vertex_normals.T
+
+    def table(k):
+        return once.get(("fields", k), lambda: ray_fields([walks[k]], layout.vertices, layout.rays, normals, rows,
+                                                          stop=stop), wait=waits)
+
+    tasks = [lambda k=k: table(k) for k in range(len(walks))]
+    if stop is None:
+        return rows, on_threads(tasks)
+    tables = []
+    for task in tasks:
+        tables.append(task())
+        if tables[-1] is None:
+            return None
+    return rows, tables
+
+
+def _layout_walks(layout):
+    """The layout's smoothing walks, built once whichever thread asks first (the others wait)."""
+    return _made_once(layout).get("walks", lambda: _walks_of(layout))
+
+
+def _walks_of(layout):
+    # Not through the cached property: Python 3.11 locks one while it is computed, so a thread
+    # could not build the walks while another builds them ahead.
+    known = layout.__dict__.get("walks")
+    return known if known is not None else lazy_walks(layout.vertices, layout.faces)
+
+
+def _made_once(layout):
     with _FIELDS_GUARD:
-        lock = layout.__dict__.setdefault("_fields_lock", threading.Lock())
-    with lock:
-        made = layout.__dict__.get("_fields")
-        if made is None and not (stop is not None and stop.is_set()):
-            rows = np.flatnonzero(readable_vertices(layout))
-            # Made ahead, on one thread: the suspect's registration has the other core.
-            table = ray_fields(layout.walks, layout.vertices, layout.rays, layout.vertex_normals.T, rows,
-                               stop=stop, threads=stop is None)
-            if table is not None:
-                made = layout._fields = (rows, table)
-        return made
+        return layout.__dict__.setdefault("_made_once", _Once())
+
+
+class _Once:
+    """Values made once, by the first thread to ask for each; the others asking meanwhile wait
+    for it, or (``wait=False``) make it as well, the first one made being kept. A maker that
+    gives None (stopped) leaves the value to the next one to ask."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._made = {}
+
+    def get(self, name, make, wait=True):
+        while True:
+            with self._lock:
+                entry = self._made.get(name)
+                if entry is None:
+                    entry = self._made[name] = (threading.Event(), [None])
+                    mine = True
+                elif entry[1][0] is not None:
+                    return entry[1][0]
+                else:
+                    mine = False
+            done, box = entry
+            if not mine and wait:
+                done.wait()
+                if box[0] is not None:
+                    return box[0]
+                continue  # its maker stopped or failed: asked again, so made here
+            value = None
+            try:
+                value = make()
+            finally:
+                with self._lock:
+                    if value is not None and box[0] is None:
+                        box[0] = value
+                        self._made[name] = entry
+                    if box[0] is None and mine and self._made.get(name) is entry:
+                        del self._made[name]
+                    if box[0] is not None or mine:
+                        done.set()
+            return value
 
 
 def noise_weights(details, slot_bounds, half_width, floor=1.0):

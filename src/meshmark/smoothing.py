@@ -19,13 +19,12 @@ probability: the chips stay independent of whatever the fit leaves.
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
 
-from ._threads import second_core
+from ._threads import on_threads
 from .geometry import bbox_diagonal
 
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
@@ -180,20 +179,10 @@ def _lazy_of(n, rows, cols, values):
     return lazy
 
 
-def _on_threads(tasks):
-    """The results of ``tasks`` (callables), in order, each on a thread of its own when the
-    process may use more than one core (``MESHMARK_THREADS``): scipy's sparse products and
-    numpy's arithmetic release the GIL, and each task computes what it would alone."""
-    if len(tasks) < 2 or not second_core():
-        return [task() for task in tasks]
-    with ThreadPoolExecutor(len(tasks)) as pool:
-        return [future.result() for future in [pool.submit(task) for task in tasks]]
-
-
 def _smoothing_columns(walks, original, column):
     """``column(change)`` of each change of :func:`_smoothings`, in its order, each walk's
-    powers on a thread of their own (:func:`_on_threads`)."""
-    per_walk = _on_threads([lambda walk=walk: [column(change) for change in _smoothings([walk], original)]
+    powers on a thread of their own (:func:`meshmark._threads.on_threads`)."""
+    per_walk = on_threads([lambda walk=walk: [column(change) for change in _smoothings([walk], original)]
                             for walk in walks])
     return [values for columns in per_walk for values in columns]
 
@@ -349,7 +338,7 @@ def _smoothings(walks, original):
             yield smoothed - original
 
 
-def ray_fields(walks, original, rays, normals, rows, stop=None, threads=True):
+def ray_fields(walks, original, rays, normals, rows, stop=None):
     """The smoothing columns of :func:`cancel_along_rays` on the vertices ``rows`` (indices; the
     ones whose deviation may be measured), all of them depending on the original alone: row k of
     the ``(len(walks) * len(POWERS), len(rows))`` result is the change of the distance along each
@@ -358,8 +347,7 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, threads=True):
     The products are made with the vertices in a locality order (:func:`_locality_order`), where
     each row's neighbours are near it in memory: a product of a million-vertex walk then takes
     about half the time. Each row keeps its entries in their order, so every sum is the walk's.
-    ``stop`` (a ``threading.Event``), once set, ends the work early: None is returned. With
-    ``threads`` each walk is on a thread of its own (:func:`_on_threads`)."""
+    ``stop`` (a ``threading.Event``), once set, ends the work early: None is returned."""
     original = np.asarray(original, dtype=float)
     rows = np.asarray(rows, dtype=np.int64)
     order = _locality_order(original)
@@ -371,6 +359,8 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, threads=True):
     wanted = rank[rows]
 
     def fields(walk):
+        if stop is not None and stop.is_set():
+            return None
         ordered, out = _reordered(walk, order, rank), []
         power, smoothed = 0, start
         for target in POWERS:
@@ -381,11 +371,13 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, threads=True):
             out.append(np.einsum("ij,ij->i", smoothed - start, along)[wanted])
         return out
 
-    tasks = [lambda walk=walk: fields(walk) for walk in walks]
-    made = _on_threads(tasks) if threads else [task() for task in tasks]
-    if any(columns is None for columns in made):
-        return None
-    return np.array([values for columns in made for values in columns])
+    made = []
+    for walk in walks:
+        columns = fields(walk)
+        if columns is None:
+            return None
+        made += columns
+    return np.array(made)
 
 
 def _locality_order(vertices):
@@ -493,9 +485,9 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
         Fit a second time with each ray weighted by the inverse of the first fit's local
         squared residual, as :func:`cancel_smoothing` does.
     fields : callable, optional
-        Called only if the suspect looks smoothed: ``(rows, table)``, :func:`ray_fields` of the
-        original on the sorted vertex indices ``rows`` (every ``known`` vertex among them), made
-        once per original; or None to have them made here.
+        Called only if the suspect looks smoothed: ``(rows, tables)``, :func:`ray_fields` of the
+        original on the sorted vertex indices ``rows`` (every ``known`` vertex among them), one
+        table per walk in order, made once per original; or None to have them made here.
 
     Returns
     -------
@@ -524,9 +516,9 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
     columns += [along[:, axis] for axis in range(3)]  # translation
     if made is not None:
-        rows, table = made
+        rows, tables = made
         position = np.searchsorted(rows, np.flatnonzero(known))
-        columns += list(table[:, position])
+        columns += [values for table in tables for values in table[:, position]]
     else:
         columns += _smoothing_columns(walks, original, field)
     design = np.stack(columns, axis=1)

@@ -151,10 +151,11 @@ class Scheme(abc.ABC):
 
     def prepare_ahead(self, prepared, options, stop):
         """What ``extract`` may need of the original for a suspect that does not keep its
-        connectivity, made on the same second thread just after :meth:`prepare_original`
-        (``prepared`` is what it returned) while the suspect is registered and resampled;
-        ``options`` are the detector options, and the work ends early once ``stop`` (a
-        ``threading.Event``) is set. Nothing (the default) when the scheme makes nothing ahead."""
+        connectivity, made in case on a thread of its own (a daemon) once
+        :meth:`prepare_original` is done (``prepared`` is what it returned), while the suspect
+        is registered and resampled; ``options`` are the detector options, and the work ends
+        early once ``stop`` (a ``threading.Event``) is set. Nothing (the default) when the
+        scheme makes nothing ahead."""
 
     def read_back_options(self):
         """Detector options for reading the scheme's own output back exactly as it was written

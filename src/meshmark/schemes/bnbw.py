@@ -142,9 +142,9 @@ class BNBWScheme(Scheme):
 
     def prepare_ahead(self, prepared, options, stop):
         """For a suspect of another connectivity: the smoothing fields along the original's rays
-        (:func:`meshmark.resample.smoothing_fields`), needed if the suspect looks smoothed after
-        resampling, several seconds at 10^6 vertices. Resampling sets ``stop`` once it has its
-        answer (the fields are then made or not needed)."""
+        (:func:`meshmark.resample.smoothing_fields`, at a low priority), needed if the suspect
+        looks smoothed after resampling, several seconds at 10^6 vertices. Resampling sets
+        ``stop`` once it needs them or knows it does not."""
         if prepared is None or not (options or DetectorOptions()).cancel_along_rays:
             return
         prepared._fields_stop = stop
