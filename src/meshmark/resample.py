@@ -228,8 +228,9 @@ def smoothing_fields(layout, stop=None):
     prepared the layout, while it registers and resamples a suspect of another connectivity;
     ``stop``, once set, ends that early and None is returned. Each part (the walks, each walk's
     table) is made by the first thread to ask for it; a resampling that needs a part still being
-    made ahead stops that and makes the part itself (a thread of low priority may be slow to
-    end), each walk's table on a core of its own."""
+    made ahead stops that and does not wait for it (a thread of low priority may be slow to end):
+    it builds the walks itself, and goes on with a table from where the other thread got, each
+    walk's table on a core of its own."""
     if stop is not None:
         lower_priority()  # made in case: the suspect's registration and resampling come first
         if stop.is_set():
@@ -245,8 +246,11 @@ def smoothing_fields(layout, stop=None):
     normals = layout.vertex_normals.T
 
     def table(k):
+        # A resampling that finds a table still being made ahead goes on from where that got
+        # (the stopped thread ends at its next product, whenever it gets the core).
+        progress = once.get(("progress", k), dict)
         return once.get(("fields", k), lambda: ray_fields([walks[k]], layout.vertices, layout.rays, normals, rows,
-                                                          stop=stop), wait=waits)
+                                                          stop=stop, progress=progress), wait=waits)
 
     tasks = [lambda k=k: table(k) for k in range(len(walks))]
     if stop is None:

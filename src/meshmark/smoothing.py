@@ -338,7 +338,7 @@ def _smoothings(walks, original):
             yield smoothed - original
 
 
-def ray_fields(walks, original, rays, normals, rows, stop=None):
+def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
     """The smoothing columns of :func:`cancel_along_rays` on the vertices ``rows`` (indices; the
     ones whose deviation may be measured), all of them depending on the original alone: row k of
     the ``(len(walks) * len(POWERS), len(rows))`` result is the change of the distance along each
@@ -347,33 +347,39 @@ def ray_fields(walks, original, rays, normals, rows, stop=None):
     The products are made with the vertices in a locality order (:func:`_locality_order`), where
     each row's neighbours are near it in memory: a product of a million-vertex walk then takes
     about half the time. Each row keeps its entries in their order, so every sum is the walk's.
-    ``stop`` (a ``threading.Event``), once set, ends the work early: None is returned."""
-    original = np.asarray(original, dtype=float)
-    rows = np.asarray(rows, dtype=np.int64)
-    order = _locality_order(original)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    start = original[order]
-    with np.errstate(divide="ignore", invalid="ignore"):  # rays beside their surface are never measured
-        along = _along(rays[order], normals[order])
-    wanted = rank[rows]
+    ``stop`` (a ``threading.Event``), once set, ends the work early: None is returned.
+    ``progress`` (a dict), when given, keeps what is made as it is made, and a call given the
+    same dict goes on from there: another thread can take over work that was stopped."""
+    progress = {} if progress is None else progress
+    if "context" not in progress:
+        original = np.asarray(original, dtype=float)
+        order = _locality_order(original)
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        with np.errstate(divide="ignore", invalid="ignore"):  # rays beside their surface are never measured
+            along = _along(rays[order], normals[order])
+        progress["context"] = (order, rank, original[order], along, rank[np.asarray(rows, dtype=np.int64)])
+    order, rank, start, along, wanted = progress["context"]
 
-    def fields(walk):
+    def fields(k, walk):
         if stop is not None and stop.is_set():
             return None
-        ordered, out = _reordered(walk, order, rank), []
-        power, smoothed = 0, start
-        for target in POWERS:
+        # The state after each product, replaced whole: whoever goes on reads a consistent one
+        # (a stopped thread may still store the state it reached, the same values).
+        ordered, power, smoothed, out = progress.get(k) or (_reordered(walk, order, rank), 0, start, ())
+        for target in POWERS[len(out):]:
             while power < target:
                 if stop is not None and stop.is_set():
                     return None
                 smoothed, power = ordered @ smoothed, power + 1
-            out.append(np.einsum("ij,ij->i", smoothed - start, along)[wanted])
-        return out
+                progress[k] = (ordered, power, smoothed, out)
+            out = out + (np.einsum("ij,ij->i", smoothed - start, along)[wanted],)
+            progress[k] = (ordered, power, smoothed, out)
+        return list(out)
 
     made = []
-    for walk in walks:
-        columns = fields(walk)
+    for k, walk in enumerate(walks):
+        columns = fields(k, walk)
         if columns is None:
             return None
         made += columns
