@@ -541,10 +541,7 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
     record, where = _find_record(record, suspect_mesh)
     chosen = schemes.get(record["scheme"] if record else (scheme or schemes.DEFAULT))
     _check_inputs(chosen, suspect_mesh, original_mesh)
-    # The read-back's record was made from this very original a moment ago: its hash needs no check.
-    notes = _verify(record, where, key, chosen, original_mesh if _prepared is None else None)
-    if record is not None and where is not None and _record_is_beside(where, suspect_mesh):
-        notes += _pair_mismatch(record, where, suspect_mesh)
+    _check_params(record, where, chosen)
     # _prepared: the welded original and its layout, as embedding made them (the read-back).
     welded, layout = _prepared if _prepared is not None else (None, None)
     if welded is None and original_mesh:
@@ -570,6 +567,14 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
             threading.Thread(target=_prepare_ahead, args=(chosen, ahead, detector, stop), daemon=True,
                              name="meshmark-ahead").start()
     try:
+        # The record checked against the original and the key (hashing both meshes) while the
+        # original is prepared: an error still stops detection before anything is read.
+        # The read-back's record was made from this very original a moment ago: its hash needs no check.
+        started = time.perf_counter()
+        notes = _verify(record, where, key, chosen, original_mesh if _prepared is None else None)
+        if record is not None and where is not None and _record_is_beside(where, suspect_mesh):
+            notes += _pair_mismatch(record, where, suspect_mesh)
+        timing["load"] += time.perf_counter() - started
         started = time.perf_counter()
         step("register")
         if not bbox_extents(suspect_mesh.vertices).any():
@@ -733,17 +738,22 @@ def _check_inputs(scheme, suspect_mesh, original_mesh):
                 raise MeshFileError(mesh.name, f"the {role} has no faces (a point cloud): rays need a surface to resample; mesh it first")
 
 
+def _check_params(record, where, scheme):
+    """The record's parameters, checked before anything is made with them."""
+    if record is None:
+        return
+    try:
+        scheme.check_record_params(record["params"])
+    except ParameterError as error:
+        raise RecordError(f"{where}: malformed parameters ({error})") from None
+
+
 def _verify(record, where, key, scheme, original_mesh):
     """Warnings from checking the record against the original and the key (errors raise)."""
     if record is None:
         return ["no record given: default parameters and a 64-bit key payload assumed"]
     original = (original_mesh.vertices, original_mesh.faces) if original_mesh else (None, None)
-    notes = verify_record(record, key, *original, where)
-    try:
-        scheme.check_record_params(record["params"])
-    except ParameterError as error:
-        raise RecordError(f"{where}: malformed parameters ({error})") from None
-    return notes
+    return verify_record(record, key, *original, where)
 
 
 def _payload_settings(record, scheme, key, welded):
