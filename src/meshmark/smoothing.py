@@ -361,29 +361,38 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
         progress["context"] = (order, rank, original[order], along, rank[np.asarray(rows, dtype=np.int64)])
     order, rank, start, along, wanted = progress["context"]
 
+    def stopped():
+        return stop is not None and stop.is_set()
+
     def fields(k, walk):
-        if stop is not None and stop.is_set():
+        if stopped():
             return None
-        # The state after each product, replaced whole: whoever goes on reads a consistent one
-        # (a stopped thread may still store the state it reached, the same values).
-        ordered, power, smoothed, out = progress.get(k) or (_reordered(walk, order, rank), 0, start, ())
-        for target in POWERS[len(out):]:
-            while power < target:
-                if stop is not None and stop.is_set():
+        # The state after each product, replaced whole, so that whoever goes on reads one that
+        # holds together; a stopped thread stores nothing more (a state it stores as it stops
+        # has the same values). The table's rows are filled in place.
+        state = progress.get(k) or (_reordered(walk, order, rank), 0, start, 0,
+                                    np.empty((len(POWERS), len(wanted))))
+        ordered, power, smoothed, done, table = state
+        for index in range(done, len(POWERS)):
+            while power < POWERS[index]:
+                if stopped():
                     return None
                 smoothed, power = ordered @ smoothed, power + 1
-                progress[k] = (ordered, power, smoothed, out)
-            out = out + (np.einsum("ij,ij->i", smoothed - start, along)[wanted],)
-            progress[k] = (ordered, power, smoothed, out)
-        return list(out)
+                if stopped():
+                    return None
+                progress[k] = (ordered, power, smoothed, index, table)
+            table[index] = np.einsum("ij,ij->i", smoothed - start, along)[wanted]
+            progress[k] = (ordered, power, smoothed, index + 1, table)
+        progress.pop(k, None)  # the walk's copy and its last power are not kept
+        return table
 
     made = []
     for k, walk in enumerate(walks):
-        columns = fields(k, walk)
-        if columns is None:
+        table = fields(k, walk)
+        if table is None:
             return None
-        made += columns
-    return np.array(made)
+        made.append(table)
+    return made[0] if len(made) == 1 else np.concatenate(made) if made else np.zeros((0, len(wanted)))
 
 
 def _locality_order(vertices):
