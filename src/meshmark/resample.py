@@ -82,7 +82,7 @@ class Resampled:
     cancelled: dict = field(default_factory=dict)
 
 
-def readable_vertices(layout, boundary=None):
+def readable_vertices(layout):
     """Vertices that any close copy lets us read: the ray from the centre through the vertex
     meets the surface at an angle with ``|cos(ray, normal)| >= MIN_COSINE``, every triangle of
     the vertex's fan faces the ray the same way (on a fold seen from the centre, a ray passing a
@@ -90,8 +90,7 @@ def readable_vertices(layout, boundary=None):
     boundary (where a ray can slip off the edge). Then the ray through the vertex pierces its
     own fan on the original and on every close copy, which needs no ray casting to check.
 
-    Made once per layout (a copy each time): the face normals it needs are released after it.
-    ``boundary``: the boundary vertices of the layout's faces, when already found."""
+    Made once per layout (a copy each time): the face normals it needs are released after it."""
     known = getattr(layout, "_readable", None)
     if known is not None:
         return known.copy()
@@ -117,7 +116,7 @@ def readable_vertices(layout, boundary=None):
             folded[v[face_cos < MIN_FAN_COSINE]] = True
     layout.release_face_normals()  # nothing after this test needs them
     readable[used] = (np.abs(along[used]) >= MIN_COSINE) & ~folded[used]
-    readable[boundary_vertices(faces, layout.n) if boundary is None else boundary] = False
+    readable[boundary_vertices(faces, layout.n)] = False
     layout._readable = readable.copy()
     return readable
 

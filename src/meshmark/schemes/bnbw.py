@@ -16,18 +16,14 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from ..decoding import matched_filter
-from .._threads import second_core
 from ..errors import ParameterError
-from ..geometry import boundary_vertices
 from ..layout import Layout, check_int
 from ..modulation import MODES, PAPER_ALPHA, filter_weights, pattern, slot_assignment
 from ..resample import DetectorOptions, readable_vertices, resample, smoothing_fields
-from ..smoothing import first_step
 from ..suspect import prepare_suspect, suspect_poses
 from ..synthesis import displaced, norm_change
 from ..tamper import section_evidence, vertex_deviation
@@ -124,20 +120,9 @@ class BNBWScheme(Scheme):
     def prepare_original(self, vertices, faces, params):
         """The original's layout with all that detection needs of the original alone made: its
         readable vertices and its first smoothing step (both kept in the layout)."""
-        if not second_core():
-            layout = self.layout(vertices, faces, params)
-            readable_vertices(layout)
-            layout.first_step  # noqa: B018 (made and kept)
-            return layout
-        # The first step and the boundary need the mesh alone: made beside the layout, on a
-        # thread of their own (detection waits for all three when the suspect keeps the
-        # original's connectivity; the same arrays as made one after the other).
-        with ThreadPoolExecutor(1) as pool:
-            step = pool.submit(first_step, vertices, faces)
-            boundary = pool.submit(boundary_vertices, np.asarray(faces), len(vertices))
-            layout = self.layout(vertices, faces, params)
-            readable_vertices(layout, boundary.result())
-            layout.first_step = step.result()
+        layout = self.layout(vertices, faces, params)
+        readable_vertices(layout)
+        layout.first_step  # noqa: B018 (made and kept)
         return layout
 
     def prepare_ahead(self, prepared, options, stop):
