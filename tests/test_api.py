@@ -385,3 +385,21 @@ def test_the_original_prepared_on_a_second_core_reads_as_on_one(threads, monkeyp
     monkeypatch.setattr(BNBWScheme, "layout", refuse)
     with pytest.raises(meshmark.ParameterError, match=r": no layout$"):
         meshmark.detect((noisy, faces), (vertices, faces), "ahead", record=marked.record)
+
+
+def test_a_copy_of_another_connectivity_reads_the_same_with_the_fields_made_ahead(monkeypatch):
+    vertices, faces = demo_mesh()
+    marked = meshmark.embed((vertices, faces), "ahead", bits=16, measure=False)
+    copy = marked.vertices, faces
+    for spec in ("simplify:ratio=0.5", "smooth:iterations=20"):
+        copy = attacks.apply(spec, *copy, seed=1)
+    monkeypatch.setenv("MESHMARK_THREADS", "1")
+    alone = meshmark.detect(copy, (vertices, faces), "ahead", record=marked.record)
+    monkeypatch.setenv("MESHMARK_THREADS", "2")
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    report = meshmark.detect(copy, (vertices, faces), "ahead", record=marked.record)
+    assert "rays" in report.evidence["smoothing_cancelled"]  # the fit along the rays was made
+    assert report.evidence["smoothing_cancelled"] == alone.evidence["smoothing_cancelled"]
+    assert report.detected and report.p_false_positive == alone.p_false_positive
+    assert np.array_equal(report.bit_scores, alone.bit_scores)
+    assert np.array_equal(report.vertex_deviation, alone.vertex_deviation, equal_nan=True)

@@ -101,3 +101,18 @@ def test_fan_hits_of_vertices_on_their_rays_equal_the_intersections(blob, monkey
     mixed = Surface(off, faces, origin=centre).fan_hits(centre, vertices, index)
     monkeypatch.setattr(rays, "ON_RAY", -1.0)
     np.testing.assert_array_equal(mixed, Surface(off, faces, origin=centre).fan_hits(centre, vertices, index))
+
+
+def test_the_retry_skips_targets_out_of_reach_and_finds_the_same_hits_within_it(blob):
+    vertices, faces, centre, diagonal = blob
+    kept = faces[vertices[faces].mean(axis=1)[:, 0] > centre[0]]  # half of the blob cut off
+    cropped = _radially_moved(vertices, centre, 1e-4 * diagonal)
+    reach = 0.01 * diagonal
+    full = Surface(cropped, kept, origin=centre).cast_through(centre, vertices, diagonal, accept=1e-5 * diagonal)
+    reached = Surface(cropped, kept, origin=centre).cast_through(centre, vertices, diagonal, accept=1e-5 * diagonal,
+                                                                  reach=reach)
+    rho = np.linalg.norm(vertices - centre, axis=1)
+    within = np.abs(full - rho) <= reach
+    assert within.sum() > 0.3 * len(vertices)
+    assert np.array_equal(full[within], reached[within])
+    assert not np.any(np.abs(reached[~within] - rho[~within]) <= reach)

@@ -142,3 +142,47 @@ def test_a_copy_that_differs_only_by_rounding_reports_no_smoothing_cancelled(blo
     assert np.max(np.abs(result.deviation[result.readable])) <= 1e-12 * layout.diagonal
     np.testing.assert_array_equal(result.details, 0.0)
     assert result.cancelled == {}
+
+
+def test_parts_made_once_are_waited_for_taken_over_and_made_again_when_stopped():
+    import threading
+    import time
+
+    from meshmark.resample import _Once
+
+    once, made = _Once(), []
+
+    def slow(value, seconds=0.2):
+        def make():
+            made.append(value)
+            time.sleep(seconds)
+            return value
+        return make
+
+    first = threading.Thread(target=lambda: once.get("a", slow(1)))
+    first.start()
+    time.sleep(0.05)
+    assert once.get("a", slow(2)) == 1  # waited for
+    first.join()
+    stop = threading.Event()
+
+    def until_stopped():
+        while not stop.is_set():
+            time.sleep(0.01)
+        return None
+
+    ahead = threading.Thread(target=lambda: once.get("b", until_stopped))
+    ahead.start()
+    time.sleep(0.05)
+    stop.set()
+    assert once.get("b", slow(3, 0.0), wait=False) == 3  # made beside it, kept
+    ahead.join()
+    assert once.get("b", slow(4)) == 3
+    stop2 = threading.Event()
+    ahead = threading.Thread(target=lambda: once.get("c", lambda: None if stop2.wait() else 5))
+    ahead.start()
+    time.sleep(0.05)
+    threading.Timer(0.05, stop2.set).start()
+    assert once.get("c", slow(6, 0.0)) == 6  # its maker stopped: made here
+    ahead.join()
+    assert made == [1, 3, 6]

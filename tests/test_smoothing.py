@@ -124,3 +124,77 @@ def test_the_reweighted_fit_along_rays_follows_the_quiet_parts_too(bumpy):
         assert fit.applied
         left[reweight] = np.sqrt(np.mean(fit.deviation[quiet & known] ** 2))
     assert left[True] < 0.5 * left[False]
+
+
+def test_lazy_walks_are_the_lazy_umbrella_and_cotangent_operators_bit_for_bit(bumpy):
+    from meshmark.smoothing import _lazy, lazy_walks
+
+    vertices, faces = bumpy
+    # Isolated vertices, a degenerate face and an edge of three faces as well.
+    extra = len(vertices)
+    vertices = np.vstack([vertices, np.random.default_rng(0).normal(size=(5, 3))])
+    faces = np.vstack([faces, [[extra, extra, extra + 1], [0, 1, extra + 2], [0, 1, extra + 3]]])
+    for built, expected in zip(lazy_walks(vertices, faces),
+                               (_lazy(umbrella(len(vertices), faces)), _lazy(cotangent(vertices, faces)))):
+        expected.sort_indices()
+        assert np.array_equal(built.indptr, expected.indptr)
+        assert np.array_equal(built.indices, expected.indices)
+        assert np.array_equal(built.data, expected.data)
+
+
+def test_ray_fields_are_the_fields_of_the_smoothings_and_go_on_after_a_stop(bumpy):
+    import threading
+
+    from meshmark.smoothing import POWERS, _along, _smoothings, lazy_walks, ray_fields
+
+    vertices, faces = bumpy
+    walks = lazy_walks(vertices, faces)
+    rays = vertices / np.linalg.norm(vertices, axis=1)[:, None]
+    normals = rays + 0.1 * np.sin(vertices)
+    rows = np.arange(0, len(vertices), 3)
+    along = _along(rays[rows], normals[rows])
+    expected = np.array([np.einsum("ij,ij->i", change[rows], along) for change in _smoothings(walks, vertices)])
+    assert np.array_equal(ray_fields(walks, vertices, rays, normals, rows), expected)
+    stop, progress = threading.Event(), {}
+    stop.set()  # stopped before anything: None, and nothing kept but the shared context
+    assert ray_fields(walks[:1], vertices, rays, normals, rows, stop=stop, progress=progress) is None
+    # A thread stopped part of the way leaves its state; another goes on from it.
+    class AfterProducts:
+        def __init__(self, count):
+            self.count = count
+
+        def is_set(self):
+            self.count -= 1
+            return self.count < 0
+
+    progress = {}
+    assert ray_fields(walks[1:], vertices, rays, normals, rows, stop=AfterProducts(15), progress=progress) is None
+    assert 0 < progress[0][1] < POWERS[-1]  # the power reached
+    resumed = ray_fields(walks[1:], vertices, rays, normals, rows, progress=progress)
+    assert np.array_equal(resumed, expected[len(POWERS):])
+    assert 0 not in progress  # nothing of the walk kept once its table is made
+
+
+def test_the_fit_along_rays_with_fields_made_ahead_is_the_fit_without(bumpy, marked):
+    from meshmark.smoothing import _along, lazy_walks, ray_fields
+
+    vertices, faces = bumpy
+    rng = np.random.default_rng(1)
+    rays = vertices / np.linalg.norm(vertices, axis=1)[:, None]
+    normals = rays + 0.05 * rng.standard_normal(vertices.shape)
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    walk = umbrella(len(vertices), faces)
+    smoothed = vertices.copy()
+    for _ in range(30):
+        smoothed = smoothed + 0.03 * (walk @ smoothed - smoothed)
+    deviation = np.einsum("ij,ij->i", smoothed - vertices, _along(rays, normals))
+    known = rng.random(len(vertices)) < 0.9
+    rows = np.flatnonzero(rng.random(len(vertices)) < 0.95)
+    known &= np.isin(np.arange(len(vertices)), rows)
+    walks = lazy_walks(vertices, faces)
+    table = ray_fields(walks, vertices, rays, normals, rows)
+    made = cancel_along_rays(deviation, known, vertices, faces, rays, normals, walks=walks,
+                             fields=lambda: (rows, [table[:12], table[12:]]))
+    plain = cancel_along_rays(deviation, known, vertices, faces, rays, normals, walks=walks)
+    assert made.applied and plain.applied
+    assert np.array_equal(made.deviation, plain.deviation) and made.explained == plain.explained
