@@ -690,11 +690,12 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
 
 
 def _prepare_ahead(scheme, ahead, detector, stop):
+    """Work made in case (:meth:`Scheme.prepare_ahead`): an error in it, or in the original's
+    preparation, is left to the thread that needs the work, which meets it again itself."""
     try:
-        prepared = ahead.result()
-    except Exception:  # noqa: BLE001 (detection reports the error itself)
-        return
-    scheme.prepare_ahead(prepared, detector, stop)
+        scheme.prepare_ahead(ahead.result(), detector, stop)
+    except Exception:  # noqa: BLE001, S110
+        pass
 
 
 def _record_is_beside(where, mesh):
