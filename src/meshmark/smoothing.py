@@ -19,13 +19,12 @@ probability: the chips stay independent of whatever the fit leaves.
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse
 
-from ._threads import second_core
+from ._threads import on_threads
 from .geometry import bbox_diagonal
 
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
@@ -77,6 +76,12 @@ def cotangent(vertices, faces):
     Negative weights (opposite angles summing past 180 degrees) are clipped to zero, so the
     operator stays an averaging one; vertices without a positive weight map to themselves.
     """
+    return _row_normalised(_cotangent_weights(vertices, faces))
+
+
+def _cotangent_weights(vertices, faces):
+    """The clipped cotangent weight of each directed edge, (n, n) CSR with sorted indices and
+    duplicates summed (zero weights kept)."""
     vertices = np.asarray(vertices, dtype=float)
     faces = np.asarray(faces, dtype=np.int64)
     n = len(vertices)
@@ -93,8 +98,7 @@ def cotangent(vertices, faces):
         cols += [j, i]
         weights += [cot, cot]
     weights = np.maximum(np.concatenate(weights), 0.0)
-    matrix = scipy.sparse.csr_matrix((weights, (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
-    return _row_normalised(matrix)
+    return scipy.sparse.csr_matrix((weights, (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
 
 def _row_normalised(matrix):
@@ -120,24 +124,65 @@ class Cancellation:
 
 def lazy_walks(vertices, faces):
     """The two smoothing families the fits use: ``(I + P) / 2`` for the uniform and the
-    cotangent averaging operator ``P`` (build once per original, reuse for every suspect)."""
-    return _on_threads([lambda: _lazy(umbrella(len(vertices), faces)), lambda: _lazy(cotangent(vertices, faces))])
+    cotangent averaging operator ``P`` (build once per original, reuse for every suspect).
+
+    Both are made from one sparse matrix of the faces' directed edges (the cotangent weights'
+    own), whose pattern the uniform operator shares, with the arithmetic of
+    ``_lazy(umbrella(...))`` and ``_lazy(cotangent(...))``: the same matrices, bit for bit."""
+    vertices = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    n = len(vertices)
+    if len(faces) == 0:
+        return [_lazy(umbrella(n, faces)), _lazy(cotangent(vertices, faces))]
+    weights = _cotangent_weights(vertices, faces)
+    rows = np.repeat(np.arange(n), np.diff(weights.indptr))
+    cols = weights.indices
+    # Uniform: each edge once, no self-loops (a degenerate face's), all of weight 1.
+    uniform = rows != cols
+    return [_lazy_of(n, rows[uniform], cols[uniform], np.ones(int(uniform.sum()))),
+            _lazy_of(n, rows, cols, weights.data)]
 
 
-def _on_threads(tasks):
-    """The results of ``tasks`` (callables), in order, each on a thread of its own when the
-    process may use more than one core (``MESHMARK_THREADS``): scipy's sparse products and
-    numpy's arithmetic release the GIL, and each task computes what it would alone."""
-    if len(tasks) < 2 or not second_core():
-        return [task() for task in tasks]
-    with ThreadPoolExecutor(len(tasks)) as pool:
-        return [future.result() for future in [pool.submit(task) for task in tasks]]
+def _lazy_of(n, rows, cols, values):
+    """``_lazy(_row_normalised(M))`` for the (n, n) matrix ``M`` of entries ``values`` at the
+    sorted, distinct ``(rows, cols)``, explicit zeros included, with scipy's arithmetic: row sums
+    by scipy, zero products dropped as its sparse products drop them, entries in column order."""
+    matrix = scipy.sparse.csr_matrix((values, cols, np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])),
+                                     shape=(n, n))
+    matrix.has_sorted_indices = True
+    degree = np.asarray(matrix.sum(axis=1)).ravel()
+    isolated = ~(degree > 0)
+    inverse = np.where(isolated, 0.0, 1.0 / np.where(isolated, 1.0, degree))
+    walk = inverse[rows] * values
+    off = (walk != 0) & (rows != cols)
+    # The diagonal: 1 (the identity) plus the walk's own entry there, if any.
+    diagonal = np.zeros(n)
+    own = (walk != 0) & (rows == cols)
+    diagonal[rows[own]] = walk[own]
+    diagonal = np.where(isolated, diagonal + 1.0, diagonal)  # diags(isolated) added to the walk
+    present = isolated.copy()
+    present[rows[own]] = True
+    diagonal = np.where(present, 1.0 + diagonal, 1.0)
+    rows, cols, walk = rows[off], cols[off], walk[off]
+    # Each row's diagonal goes after its entries left of it: position = entry index + row.
+    before = np.bincount(rows[cols < rows], minlength=n)
+    counts = np.bincount(rows, minlength=n)
+    indptr = np.concatenate([[0], np.cumsum(counts + 1)])
+    size = indptr[-1]
+    data, indices = np.empty(size), np.empty(size, dtype=np.int32 if n < 2**31 else np.int64)
+    slot = np.arange(len(rows)) + rows + (cols > rows)
+    data[slot], indices[slot] = 0.5 * (0.0 + walk), cols
+    place = indptr[:-1] + before
+    data[place], indices[place] = 0.5 * diagonal, np.arange(n)
+    lazy = scipy.sparse.csr_matrix((data, indices, indptr), shape=(n, n))
+    lazy.has_sorted_indices = True
+    return lazy
 
 
 def _smoothing_columns(walks, original, column):
     """``column(change)`` of each change of :func:`_smoothings`, in its order, each walk's
-    powers on a thread of their own (:func:`_on_threads`)."""
-    per_walk = _on_threads([lambda walk=walk: [column(change) for change in _smoothings([walk], original)]
+    powers on a thread of their own (:func:`meshmark._threads.on_threads`)."""
+    per_walk = on_threads([lambda walk=walk: [column(change) for change in _smoothings([walk], original)]
                             for walk in walks])
     return [values for columns in per_walk for values in columns]
 
@@ -293,6 +338,97 @@ def _smoothings(walks, original):
             yield smoothed - original
 
 
+def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
+    """The smoothing columns of :func:`cancel_along_rays` on the vertices ``rows`` (indices; the
+    ones whose deviation may be measured), all of them depending on the original alone: row k of
+    the ``(len(walks) * len(POWERS), len(rows))`` result is the change of the distance along each
+    ray that the k-th change of :func:`_smoothings` makes, bit for bit.
+
+    The products are made with the vertices in a locality order (:func:`_locality_order`), where
+    each row's neighbours are near it in memory: a product of a million-vertex walk then takes
+    about half the time. Each row keeps its entries in their order, so every sum is the walk's.
+    ``stop`` (a ``threading.Event``), once set, ends the work early: None is returned.
+    ``progress`` (a dict), when given, keeps what is made as it is made, and a call given the
+    same dict goes on from there: another thread can take over work that was stopped."""
+    progress = {} if progress is None else progress
+    if "context" not in progress:
+        original = np.asarray(original, dtype=float)
+        order = _locality_order(original)
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        with np.errstate(divide="ignore", invalid="ignore"):  # rays beside their surface are never measured
+            along = _along(rays[order], normals[order])
+        progress["context"] = (order, rank, original[order], along, rank[np.asarray(rows, dtype=np.int64)])
+    order, rank, start, along, wanted = progress["context"]
+
+    def stopped():
+        return stop is not None and stop.is_set()
+
+    def fields(k, walk):
+        if stopped():
+            return None
+        # The state after each product, replaced whole, so that whoever goes on reads one that
+        # holds together; a stopped thread stores nothing more (a state it stores as it stops
+        # has the same values). The table's rows are filled in place.
+        state = progress.get(k) or (_reordered(walk, order, rank), 0, start, 0,
+                                    np.empty((len(POWERS), len(wanted))))
+        ordered, power, smoothed, done, table = state
+        for index in range(done, len(POWERS)):
+            while power < POWERS[index]:
+                if stopped():
+                    return None
+                smoothed, power = ordered @ smoothed, power + 1
+                if stopped():
+                    return None
+                progress[k] = (ordered, power, smoothed, index, table)
+            table[index] = np.einsum("ij,ij->i", smoothed - start, along)[wanted]
+            progress[k] = (ordered, power, smoothed, index + 1, table)
+        progress.pop(k, None)  # the walk's copy and its last power are not kept
+        return table
+
+    made = []
+    for k, walk in enumerate(walks):
+        table = fields(k, walk)
+        if table is None:
+            return None
+        made.append(table)
+    return made[0] if len(made) == 1 else np.concatenate(made) if made else np.zeros((0, len(wanted)))
+
+
+def _locality_order(vertices):
+    """An order of the vertices along a Morton (Z-order) curve of a 1024^3 grid over their box:
+    vertices near each other in space are mostly near each other in the order."""
+    vertices = np.asarray(vertices, dtype=float)
+    if len(vertices) == 0:
+        return np.zeros(0, dtype=np.int64)
+    low, size = vertices.min(axis=0), float(np.max(np.ptp(vertices, axis=0)))
+    cells = np.clip((vertices - low) * (1023.0 / size if size > 0 else 0.0), 0, 1023).astype(np.int64)
+    code = np.zeros(len(vertices), dtype=np.int64)
+    for axis in range(3):
+        x = cells[:, axis]
+        x = (x | (x << 16)) & 0x30000FF
+        x = (x | (x << 8)) & 0x300F00F
+        x = (x | (x << 4)) & 0x30C30C3
+        x = (x | (x << 2)) & 0x9249249
+        code |= x << axis
+    return np.argsort(code, kind="stable")
+
+
+def _reordered(walk, order, rank):
+    """``walk`` with its rows and columns in ``order`` (``rank`` its inverse): rows taken in that
+    order, column indices renamed, each row's entries left in their order (so its products sum
+    exactly as the walk's do)."""
+    walk = walk.tocsr()
+    lengths = np.diff(walk.indptr)[order]
+    indptr = np.concatenate([[0], np.cumsum(lengths)])
+    # Positions of each taken row's entries, row by row.
+    entries = np.repeat(walk.indptr[order] - indptr[:-1], lengths) + np.arange(indptr[-1])
+    reordered = scipy.sparse.csr_matrix((walk.data[entries], rank[walk.indices[entries]].astype(walk.indices.dtype),
+                                         indptr.astype(walk.indptr.dtype)), shape=walk.shape)
+    reordered.has_sorted_indices = False  # renamed columns are out of order; the product does not mind
+    return reordered
+
+
 def _lazy(walk):
     """(I + walk) / 2: the same smoothing family with a spectrum in [0, 1], so powers decay
     instead of oscillating."""
@@ -334,7 +470,8 @@ class RayCancellation:
     explained: float
 
 
-def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None, reweight=True):
+def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None, reweight=True,
+                      fields=None):
     """Take the smoothing of the original out of deviations measured along rays.
 
     Works for any suspect, whatever its connectivity: the fit is made on what detection
@@ -362,6 +499,10 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     reweight : bool
         Fit a second time with each ray weighted by the inverse of the first fit's local
         squared residual, as :func:`cancel_smoothing` does.
+    fields : callable, optional
+        Called only if the suspect looks smoothed: ``(rows, tables)``, :func:`ray_fields` of the
+        original on the sorted vertex indices ``rows`` (every ``known`` vertex among them), one
+        table per walk in order, made once per original; or None to have them made here.
 
     Returns
     -------
@@ -385,12 +526,22 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     def field(displacement):
         return np.einsum("ij,ij->i", displacement[known], along)
 
+    made = fields() if fields is not None else None
     walks = _walks(walks, original, faces)
     columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
     columns += [along[:, axis] for axis in range(3)]  # translation
-    columns += _smoothing_columns(walks, original, field)
+    if made is not None:
+        rows, tables = made
+        position = np.searchsorted(rows, np.flatnonzero(known))
+        columns += [values for table in tables for values in table[:, position]]
+    else:
+        columns += _smoothing_columns(walks, original, field)
     design = np.stack(columns, axis=1)
-    coefficients, *_ = np.linalg.lstsq(design, measured, rcond=None)
+    del columns, made
+    # 28 coefficients need far fewer rows than a million: fitted on an even stride of them (as
+    # cancel_smoothing's), the fit is taken out of every row.
+    stride = max(1, -(-len(measured) // FIT_VERTICES))
+    coefficients, *_ = np.linalg.lstsq(design[::stride], measured[::stride], rcond=None)
     residual = measured - design @ coefficients
     explained = 1.0 - float(residual @ residual) / total
     if explained < MIN_EXPLAINED:
@@ -402,8 +553,8 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     # Fitted again with the rows weighted down where the first fit left most (as on the vertices).
     squared = np.zeros(len(original))
     squared[known] = residual**2
-    root = _row_weights(_local_level(squared, known, walks[0])[known])
-    coefficients, *_ = np.linalg.lstsq(design * root[:, None], measured * root, rcond=None)
+    root = _row_weights(_local_level(squared, known, walks[0])[known])[::stride]
+    coefficients, *_ = np.linalg.lstsq(design[::stride] * root[:, None], measured[::stride] * root, rcond=None)
     residual = measured - design @ coefficients
     out = deviation.copy()
     out[known] = residual
