@@ -53,7 +53,7 @@ from .errors import MeshFileError, MeshmarkError, ParameterError
 from .io.atomic import check_target
 from .keys import as_key
 from .pool import START_METHOD as DEFAULT_START_METHOD
-from .pool import THREAD_LIMIT_VARIABLES, WORKER_PRELOAD, _is_pattern, available_cores, is_catalogue
+from .pool import THREAD_LIMIT_VARIABLES, WORKER_PRELOAD, available_cores, is_catalogue, is_pattern
 from .record import record_path_for
 from .registry import Registry
 
@@ -136,7 +136,7 @@ def expand_inputs(items) -> list[Path]:
             matches = sorted(p for p in path.iterdir() if _is_mesh_file(p))
             if not matches:
                 raise CatalogueError(f"{item}: the folder holds no mesh files ({', '.join(MESH_SUFFIXES)})")
-        elif _is_pattern(item):
+        elif is_pattern(item):
             matches = sorted(Path(p) for p in glob.glob(str(item), recursive=True) if _is_mesh_file(Path(p)))
             if not matches:
                 raise CatalogueError(f"{item}: the pattern matches no mesh files ({', '.join(MESH_SUFFIXES)})")
@@ -734,16 +734,15 @@ class ProcessExecutor(Executor):
             raise CatalogueError(f"workers must be at least 1, got {workers}")
         self.start_method = start_method or DEFAULT_START_METHOD
         self._pool = None
-        self._saved_environment = None
+        self._environment = None
         self._limit_threads()
         if self.start_method == "forkserver":
             pool.start_forkserver(self.workers)  # its imports overlap the caller's planning
 
     def _limit_threads(self):
-        if self._saved_environment is None:  # a pool restarted after a worker died keeps the first's
-            self._saved_environment = {name: os.environ.get(name) for name in THREAD_LIMIT_VARIABLES}
-            for name, value in pool.thread_limits(self.workers).items():
-                os.environ.setdefault(name, value)
+        if self._environment is None:  # a pool restarted after a worker died keeps the first's
+            self._environment = contextlib.ExitStack()
+            self._environment.enter_context(pool.limited_threads(self.workers))
 
     def _start(self, jobs):
         if self._pool is not None:
@@ -815,13 +814,9 @@ class ProcessExecutor(Executor):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
-        if self._saved_environment is not None:
-            for name, value in self._saved_environment.items():
-                if value is None:
-                    os.environ.pop(name, None)
-                else:
-                    os.environ[name] = value
-            self._saved_environment = None
+        if self._environment is not None:
+            self._environment.close()  # the caller's thread settings given back
+            self._environment = None
 
 
 @register_backend("dask")

@@ -1,7 +1,7 @@
 """How a catalogue's local worker processes start, light enough to run first thing in a command.
 
 The workers of :class:`meshmark.batch.ProcessExecutor` are forked from a ``forkserver`` that
-imports the pipeline once (``WORKER_PRELOAD``, about 1 s of imports). This module imports
+imports the pipeline once (``WORKER_PRELOAD``: 0.5-0.6 s of imports on a quiet core). This module imports
 nothing but the standard library, so that the command line can start that server before it
 imports numpy and the rest itself (:func:`start_early`): the server's imports then run on a
 second core while the command imports and plans its batch, instead of after it.
@@ -42,7 +42,8 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _is_pattern(item) -> bool:
+def is_pattern(item) -> bool:
+    """Whether ``item`` is a glob pattern rather than the name of a file that exists."""
     return glob.has_magic(str(item)) and not Path(item).exists()
 
 
@@ -59,7 +60,7 @@ def is_catalogue(items, *, folders=()) -> bool:
     items = list(items)
     if len(items) != 1:
         return True
-    if Path(items[0]).is_dir() or _is_pattern(items[0]):
+    if Path(items[0]).is_dir() or is_pattern(items[0]):
         return True
     return any(f is not None and (Path(f).is_dir() or str(f).endswith(("/", os.sep))) for f in folders)
 
