@@ -9,8 +9,9 @@ else 16; key "unmodelled trial T"), then each attack runs on the watermarked cop
 on the unmarked original (the control, which must never be detected). Per row: the attack's own
 MRMS (attacked copy against the watermarked copy, as a fraction of the diagonal, Metro-style
 sampling, ``meshmark.metrics.mrms``; for affine maps, of the copy as the detector registered it
-back, so what the map adds to noise or simplification), BER, log10 of the false-positive probability, the verdict
-at 1e-6, the registration model the detector chose, and whether the control was detected.
+back, so what the map adds to noise or simplification), BER (of the bits read with the sign undone when the
+copy is detected inverted), log10 of the false-positive probability, the verdict at 1e-6, the polarity of a
+detected copy, the registration model the detector chose, and whether the control was detected.
 Rows go to ``--csv`` as they finish (a rerun skips rows already there) and the Markdown table
 is printed at the end. ``--level`` and ``--sections`` set the scheme's analysis level and section
 count (default: the scheme's own); each row records the ones used, and the group ``kept`` holds
@@ -67,7 +68,7 @@ GROUPS = {
     ],
 }
 FIELDS = ["mesh", "bits", "level", "sections", "trial", "attack", "attack_mrms", "ber", "correlation", "log10_p",
-          "detected", "model", "control_log10_p", "control_detected", "slots", "seconds"]
+          "detected", "polarity", "model", "control_log10_p", "control_detected", "slots", "seconds"]
 
 
 def log10(p):
@@ -124,13 +125,14 @@ def run(meshes, groups, trials, csv_path, mesh_dir, settings):
                                                          else (v, f))),
                            "ber": report.ber, "correlation": report.correlation,
                            "log10_p": log10(report.p_false_positive),
-                           "detected": report.detected, "model": report.registration.get("model", "similarity"),
+                           "detected": report.detected, "polarity": report.polarity or "",
+                           "model": report.registration.get("model", "similarity"),
                            "control_log10_p": log10(control.p_false_positive), "control_detected": control.detected,
                            "slots": marked.info.get("slots", ""), "seconds": time.perf_counter() - started}
                     writer.writerow(row)
                     handle.flush()
                     print(f"{name:11s} {spec:50s} mrms {row['attack_mrms']:.2e} ber {row['ber']:.3f} "
-                          f"log10p {row['log10_p']:7.1f} {row['model']:10s} control {row['control_detected']} "
+                          f"log10p {row['log10_p']:7.1f} {row['polarity'] or '-':8s} {row['model']:10s} control {row['control_detected']} "
                           f"{row['seconds']:.0f} s", flush=True)
 
 
@@ -138,8 +140,9 @@ def table(csv_path, meshes, groups):
     with csv_path.open() as handle:
         rows = list(csv.DictReader(handle))
     specs = [s for g in groups for s in GROUPS[g]]
-    print("\n| attack | mesh | attack MRMS | BER | log10 p | detected at 1e-6 | registration | controls detected |")
-    print("|---|---|---:|---:|---:|---:|---|---:|")
+    print("\n| attack | mesh | attack MRMS | BER | log10 p | detected at 1e-6 | read inverted | registration | "
+          "controls detected |")
+    print("|---|---|---:|---:|---:|---:|---:|---|---:|")
     for spec in specs:
         for name in meshes:
             chunk = [r for r in rows if r["attack"] == spec and r["mesh"] == name]
@@ -148,9 +151,11 @@ def table(csv_path, meshes, groups):
             mean = lambda key: float(np.mean([float(r[key]) for r in chunk]))  # noqa: E731
             detected = sum(r["detected"] == "True" for r in chunk)
             controls = sum(r["control_detected"] == "True" for r in chunk)
+            inverted = sum(r.get("polarity") == "inverted" for r in chunk)
             models = "/".join(sorted({r["model"] for r in chunk}))
             print(f"| `{spec}` | {name} ({chunk[0]['bits']} b) | {mean('attack_mrms'):.1e} | {mean('ber'):.3f} | "
-                  f"{mean('log10_p'):.0f} | {detected}/{len(chunk)} | {models} | {controls}/{len(chunk)} |")
+                  f"{mean('log10_p'):.0f} | {detected}/{len(chunk)} | {inverted}/{len(chunk)} | {models} | "
+                  f"{controls}/{len(chunk)} |")
 
 
 def main(argv=None):

@@ -139,6 +139,48 @@ def test_message_round_trips_and_checks_its_keyed_tag():
     assert not wrong.detected and not wrong.message_ok
 
 
+@pytest.fixture(scope="module")
+def inverted_copies():
+    """A small generated mesh marked with a key payload and with a message, and each mark
+    reversed: ``2 x original - marked`` (the mark subtracted twice)."""
+    v, f = demo_mesh(subdivisions=4)
+    key_marked = meshmark.embed((v, f), KEY, measure=False)
+    message_marked = meshmark.embed((v, f), KEY, message="ACME", measure=False)
+    return (v, f), key_marked, message_marked
+
+
+def test_a_copy_carrying_the_mark_reversed_is_detected_inverted_with_no_bit_error_after_undoing_it(inverted_copies):
+    (v, f), marked, _ = inverted_copies
+    normal = meshmark.detect((marked.vertices, f), (v, f), KEY, record=marked.record)
+    inverted = meshmark.detect((2 * v - marked.vertices, f), (v, f), KEY, record=marked.record)
+    assert normal.detected and normal.polarity == "normal" and normal.ber == 0.0
+    assert inverted.detected and inverted.polarity == "inverted" and inverted.p_false_positive <= 1e-6
+    # Read with the sign undone: the key's own bits, and evidence as strong as the normal copy's.
+    assert inverted.ber == 0.0 and inverted.correlation == 1.0
+    np.testing.assert_array_equal(inverted.bits, inverted.expected_bits)
+    assert inverted.evidence["z"] == pytest.approx(-normal.evidence["z"], rel=1e-3)
+    assert inverted.p_false_positive == pytest.approx(normal.p_false_positive, rel=0.1)
+    assert inverted.to_dict()["polarity"] == "inverted" and any("sign reversed" in w for w in inverted.warnings)
+    assert all(section["agreement"] >= 0 for section in inverted.sections if section["read"])
+
+
+def test_a_message_copy_carrying_the_mark_reversed_reads_its_message(inverted_copies):
+    (v, f), _, marked = inverted_copies
+    report = meshmark.detect((2 * v - marked.vertices, f), (v, f), KEY, record=marked.record, message="ACME")
+    assert report.detected and report.polarity == "inverted"
+    assert report.message == "ACME" and report.message_ok and report.message_verified is True and report.ber == 0.0
+
+
+def test_an_exact_copy_of_an_unmarked_mesh_is_not_detected_and_has_no_polarity(inverted_copies):
+    (v, f), marked, _ = inverted_copies
+    report = meshmark.detect((v.copy(), f), (v, f), KEY, record=marked.record)
+    # Every score is exactly zero (no slot evidence, z = 0); the bits all read 0, so the bit
+    # test sees only how many of the key's bits are 0, a fair count over keys.
+    assert not report.detected and report.polarity is None and report.evidence["z"] == 0.0
+    assert report.evidence["p_slots"] == 1.0 and report.p_false_positive > 1e-3
+    assert report.to_dict()["polarity"] is None
+
+
 def test_save_writes_the_record_beside_the_mesh_and_detect_finds_it(tmp_path):
     v, f = demo_mesh(subdivisions=5)
     marked = meshmark.embed((v, f), KEY, measure=False)

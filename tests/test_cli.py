@@ -30,6 +30,23 @@ def run(*args):
     return CliRunner().invoke(main, [str(a) for a in args])
 
 
+def test_detect_says_when_the_copy_carries_the_mark_reversed(files, tmp_path):
+    folder, original, marked, _ = files
+    v = io.load_mesh(original).vertices
+    mesh = io.load_mesh(marked)
+    reversed_copy = tmp_path / "reversed.ply"
+    io.write_mesh(reversed_copy, 2 * v - mesh.vertices, mesh.faces)
+    record = folder / "blob_marked.ply.meshmark.json"
+    table = run("detect", reversed_copy, "--original", original, "--key", "cli key", "--record", record)
+    assert table.exit_code == 0, table.output
+    assert "WATERMARK DETECTED" in table.output and "INVERTED" in table.output
+    report = json.loads(run("detect", reversed_copy, "--original", original, "--key", "cli key", "--record", record,
+                            "--json").output)
+    assert report["detected"] is True and report["polarity"] == "inverted" and report["ber"] == 0.0
+    normal = json.loads(run("detect", marked, "--original", original, "--key", "cli key", "--json").output)
+    assert normal["polarity"] == "normal"
+
+
 def test_version_and_help():
     assert run("--version").output.startswith("meshmark, version")
     out = run("--help").output

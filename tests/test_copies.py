@@ -51,6 +51,15 @@ def test_a_single_noised_leak_names_its_recipient_and_nobody_else(issued):
     assert result.accused[0]["p_false_positive"] <= 1e-6
 
 
+def test_a_leak_carrying_the_mark_reversed_is_traced_to_its_recipient_and_nobody_else(issued):
+    _, original, _, path, copies = issued
+    reversed_leak = 2 * original[0] - copies[2]  # carol's copy with its mark subtracted twice
+    result = trace((reversed_leak, original[1]), original, KEY, path)
+    assert result.detected and result.detection.polarity == "inverted"
+    assert accused(result) == ["carol"] and result.accused[0]["p_false_positive"] <= 1e-6
+    assert result.message == "carol"
+
+
 def test_the_average_of_two_copies_names_both_colluders(issued):
     _, original, _, path, copies = issued
     mixed = attacks.apply("noise:0.001", (copies[0] + copies[3]) / 2, original[1], seed=2)

@@ -106,6 +106,33 @@ def test_noise_weights_keep_the_sign_flip_bound_on_an_unmarked_smoothed_copy(blo
         assert (p_values <= alpha).mean() <= alpha + 3 * np.sqrt(alpha * (1 - alpha) / len(p_values))
 
 
+@pytest.mark.parametrize("attack", ["meshlab_laplacian:10", "noise:0.003"])
+def test_the_two_sided_bound_holds_on_an_unmarked_copy_over_many_keys(blob, attack):
+    """The decision's two-sided slot bound ``P(|z| >= t) <= 2 exp(-t^2 / 2)`` on an unmarked copy
+    (MeshLab's cotangent Laplacian x10, slot weights on; noise, no fit), read with 600 keys: the
+    share of keys with p <= alpha stays within sampling error of alpha or below, and so does the
+    share on each side (a one-sided alpha / 2 each), so the sign of ``z`` under the null is fair."""
+    vertices, faces, layout = blob
+    suspect, _ = attacks.apply(attack, vertices, faces, seed=0)
+    sample = resample(suspect, faces, layout, PEAK)
+    assert np.count_nonzero(sample.details) > 0.5 * layout.n_slots
+    z, p_values = [], []
+    for i in range(600):
+        bit_of_slot, chips = slot_assignment(Key.from_passphrase(f"two-sided null key {i}"), layout.n_slots, 16)
+        expected = np.random.default_rng(i).integers(0, 2, 16) * 2.0 - 1.0
+        zi, p = statistics.sign_flip_bound(sample.details * chips * expected[bit_of_slot], two_sided=True)
+        z.append(zi)
+        p_values.append(p)
+    z, p_values = np.array(z), np.array(p_values)
+    n = len(p_values)
+    for alpha in (0.01, 0.05, 0.2):
+        assert (p_values <= alpha).mean() <= alpha + 3 * np.sqrt(alpha * (1 - alpha) / n)
+        for side in (z > 0, z < 0):
+            assert ((p_values <= alpha) & side).mean() <= alpha / 2 + 3 * np.sqrt(alpha / 2 * (1 - alpha / 2) / n)
+    # Fair signs: about as many keys read the copy positively as negatively.
+    assert abs((z > 0).mean() - 0.5) <= 3 * np.sqrt(0.25 / n)
+
+
 def test_the_cosine_weight_changes_the_details_of_a_noisy_suspect_but_not_the_masks(blob):
     vertices, faces, layout = blob
     noisy = vertices + np.random.default_rng(0).normal(scale=1e-3 * layout.diagonal, size=vertices.shape)

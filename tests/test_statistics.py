@@ -122,6 +122,28 @@ def test_sign_flip_bound_is_one_when_the_evidence_is_not_positive():
     assert z == pytest.approx(-3 / math.sqrt(5), rel=1e-15) and bound == 1.0
 
 
+def test_the_two_sided_sign_flip_bound_is_twice_the_one_sided_and_the_same_for_reversed_terms():
+    terms = np.array([3.0, 4.0])  # z = 1.4
+    z, bound = statistics.sign_flip_bound(terms, two_sided=True)
+    assert z == pytest.approx(1.4, rel=1e-15) and bound == pytest.approx(2 * math.exp(-0.98), rel=1e-12)
+    z, reversed_bound = statistics.sign_flip_bound(-terms, two_sided=True)
+    assert z == pytest.approx(-1.4, rel=1e-15) and reversed_bound == bound
+
+
+def test_the_two_sided_sign_flip_bound_is_capped_at_one():
+    assert statistics.sign_flip_bound([1.0, -1.0, 1.0], two_sided=True)[1] == 1.0  # 2 exp(-1/6) > 1
+    assert statistics.sign_flip_bound([0.0], two_sided=True) == (0.0, 1.0)
+
+
+def test_the_two_sided_sign_flip_bound_is_at_least_the_exact_two_sided_null_tail():
+    # n equal magnitudes, fair signs: P(|z| >= |2k - n| / sqrt(n)) is P(K >= k) + P(K <= n - k).
+    n = 25
+    for k in range(0, n + 1):
+        terms = [1.0] * k + [-1.0] * (n - k)
+        exact = min(Fraction(1), 2 * exact_tail(max(k, n - k), n))
+        assert statistics.sign_flip_bound(terms, two_sided=True)[1] >= float(exact), f"{k} of {n} positive terms"
+
+
 def test_sign_flip_bound_of_no_evidence_is_z_zero_and_bound_one():
     assert statistics.sign_flip_bound([0.0, 0.0, 0.0]) == (0.0, 1.0)
     assert statistics.sign_flip_bound([]) == (0.0, 1.0)
@@ -136,6 +158,21 @@ def test_sign_flip_bound_is_at_least_the_exact_null_tail_of_equal_magnitude_term
         z, bound = statistics.sign_flip_bound(terms)
         assert z == pytest.approx((2 * k - n) / math.sqrt(n), rel=1e-12)
         assert bound >= float(exact_tail(k, n)), f"{k} of {n} positive terms"
+
+
+# --------------------------------------------------------------------------- two-sided bit test
+
+
+@pytest.mark.parametrize("total", TOTALS)
+def test_the_two_sided_bit_probability_is_the_exact_tail_of_as_many_matches_or_mismatches(total):
+    for matching in range(total + 1):
+        exact = min(Fraction(1), 2 * exact_tail(max(matching, total - matching), total))
+        assert statistics.two_sided_bit_probability(matching, total) == pytest.approx(float(exact), rel=1e-12)
+
+
+def test_all_bits_wrong_is_as_unlikely_as_all_bits_right():
+    assert statistics.two_sided_bit_probability(0, 64) == statistics.two_sided_bit_probability(64, 64)
+    assert statistics.two_sided_bit_probability(64, 64) == pytest.approx(2.0**-63, rel=1e-12)
 
 
 # --------------------------------------------------------------------------- Bonferroni
@@ -227,32 +264,82 @@ def test_calibrate_threshold_falls_as_the_sequences_get_longer():
 # --------------------------------------------------------------------------- the decision rule
 
 
-def test_threshold_gives_the_fewest_matching_bits_and_the_z_the_combined_bound_needs():
+def test_threshold_gives_the_fewest_matching_bits_and_the_z_the_combined_two_sided_bound_needs():
     n_bits, false_alarm = 64, 1e-6
-    needed = next(m for m in range(n_bits + 2) if m > n_bits or exact_tail(m, n_bits) <= Fraction(false_alarm))
+    # Bits alone decide when 2 (Bonferroni) x 2 (two-sided) x P(X >= m) <= false_alarm.
+    needed = next(m for m in range(n_bits + 2) if m > n_bits or 4 * exact_tail(m, n_bits) <= Fraction(false_alarm))
     threshold = statistics.threshold(n_bits, false_alarm)
     assert threshold["false_alarm"] == false_alarm and threshold["min_matching_bits"] == needed
     # m matches of n +-1 bits: sum(a * b) / n = (m - (n - m)) / n.
     assert threshold["correlation"] == pytest.approx((2 * needed - n_bits) / n_bits, rel=1e-12)
-    # Bonferroni over two tests: 2 exp(-z^2 / 2) = false_alarm.
-    assert 2 * math.exp(-threshold["z"] ** 2 / 2) == pytest.approx(false_alarm, rel=1e-9)
+    # Bonferroni over two two-sided tests: 2 x 2 exp(-z^2 / 2) = false_alarm.
+    assert 4 * math.exp(-threshold["z"] ** 2 / 2) == pytest.approx(false_alarm, rel=1e-9)
+    # And the decision agrees: that many matching bits detect, one fewer do not (no slot evidence).
+    expected = np.ones(n_bits, dtype=np.uint8)
+    for matching, detected in ((needed, True), (needed - 1, False)):
+        bits = expected.copy()
+        bits[matching:] = 0
+        assert statistics.decide(bits, expected, [0.0], false_alarm).detected is detected
 
 
-def test_decide_combines_the_exact_bit_tail_and_the_hoeffding_bound_by_bonferroni():
+def test_decide_combines_the_two_sided_bit_tail_and_hoeffding_bound_by_bonferroni():
     expected = np.array([1, 0] * 8, dtype=np.uint8)
     bits = expected.copy()
     bits[:4] ^= 1  # 12 of 16 bits match
     terms = np.ones(9)  # z = 9 / 3 = 3
-    p_bits, p_slots = float(exact_tail(12, 16)), math.exp(-4.5)
+    p_bits, p_slots = 2 * float(exact_tail(12, 16)), 2 * math.exp(-4.5)
     p_value = 2 * min(p_bits, p_slots)
     decision = statistics.decide(bits, expected, terms, false_alarm=0.05)
     assert decision.p_bits == pytest.approx(p_bits, rel=1e-12)
     assert decision.z == pytest.approx(3.0, rel=1e-15) and decision.p_slots == pytest.approx(p_slots, rel=1e-12)
     assert decision.p_value == pytest.approx(p_value, rel=1e-12)
-    assert decision.ber == 0.25
+    assert decision.ber == 0.25 and decision.polarity == "normal"
     assert decision.correlation == pytest.approx(integer_pearson(bits.tolist(), expected.tolist()), rel=1e-12)
     assert decision.detected is True
     assert statistics.decide(bits, expected, terms, false_alarm=p_value * (1 - 1e-9)).detected is False
+
+
+def test_a_reversed_copy_is_detected_with_the_same_p_value_and_read_inverted_with_the_sign_undone():
+    expected = np.array([1, 0] * 8, dtype=np.uint8)
+    bits = expected.copy()
+    bits[:4] ^= 1  # 12 of 16 match; reversed, 12 of 16 mismatch
+    terms = np.ones(9)
+    normal = statistics.decide(bits, expected, terms, false_alarm=0.05)
+    reversed_ = statistics.decide(1 - bits, expected, -terms, false_alarm=0.05)
+    assert reversed_.p_value == normal.p_value and reversed_.detected
+    assert reversed_.polarity == "inverted" and reversed_.z == -normal.z
+    # Read with the sign undone: the BER and correlation of the complement, as for the normal copy.
+    assert reversed_.ber == normal.ber == 0.25 and reversed_.correlation == pytest.approx(normal.correlation)
+
+
+def test_an_undetected_copy_has_no_polarity_and_keeps_its_bits_as_decoded():
+    expected = np.array([1, 0] * 8, dtype=np.uint8)
+    bits = 1 - expected
+    bits[:6] = expected[:6]  # 6 of 16 match
+    decision = statistics.decide(bits, expected, [-1.0, 1.0, -1.0], false_alarm=1e-6)
+    assert not decision.detected and decision.polarity is None and decision.direction == -1
+    assert decision.ber == pytest.approx(10 / 16)
+
+
+def test_the_polarity_is_the_sign_of_the_test_that_decides():
+    expected = np.ones(64, dtype=np.uint8)
+    # Every bit right (p_bits 2^-63), slot evidence weakly against (|z| = 1): the bits decide.
+    decision = statistics.decide(expected, expected, [1.0, -1.0, -1.0, -1.0], false_alarm=1e-6)
+    assert decision.detected and decision.polarity == "normal"
+    # Bits even (p_bits 1), slot evidence strongly against: the slots decide.
+    bits = expected.copy()
+    bits[::2] = 0
+    decision = statistics.decide(bits, expected, -np.ones(100), false_alarm=1e-6)
+    assert decision.detected and decision.polarity == "inverted" and decision.ber == 0.5
+
+
+def test_a_bonferroni_correction_that_ends_a_detection_restores_the_bits_as_decoded():
+    expected = np.array([1, 0] * 8, dtype=np.uint8)
+    decision = statistics.decide(1 - expected, expected, -np.ones(100), false_alarm=1e-6)
+    assert decision.inverted and decision.ber == 0.0 and decision.correlation == 1.0
+    weaker = decision.with_p_value(1e-3, 1e-6)
+    assert not weaker.detected and weaker.polarity is None and weaker.ber == 1.0 and weaker.correlation == -1.0
+    assert weaker.with_p_value(1e-9, 1e-6).ber == 0.0
 
 
 def test_decide_without_known_bits_has_no_evidence():

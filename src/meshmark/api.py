@@ -345,10 +345,16 @@ class Detection:
     ber : float or None
         Bit error rate of the same bits.
     p_false_positive : float
-        Probability that an unmarked mesh or a wrong key would score at least as well: twice
-        the smaller of ``evidence["p_bits"]`` (exact binomial tail of the matching bits) and
-        ``evidence["p_slots"]`` (Hoeffding bound of the soft, slot-level correlation), a valid
-        p-value for the two tests together (Bonferroni).
+        Probability that an unmarked mesh or a wrong key would score at least as well, with
+        either sign: twice the smaller of ``evidence["p_bits"]`` (exact two-sided binomial tail
+        of the matching bits) and ``evidence["p_slots"]`` (two-sided Hoeffding bound of the
+        soft, slot-level correlation ``evidence["z"]``), a valid p-value for the two tests
+        together (Bonferroni).
+    polarity : str or None
+        For a detected copy, ``"normal"``, or ``"inverted"`` when it carries the key's pattern
+        with its sign reversed (both tests are two-sided, so that is as much evidence): its
+        ``bits``, ``ber``, ``correlation``, message and fingerprint scores are then read with
+        the sign undone. None when nothing is detected.
     threshold : dict
         ``false_alarm`` rate, ``min_matching_bits`` and the equivalent ``correlation``.
     message, message_ok
@@ -373,6 +379,7 @@ class Detection:
     p_false_positive: float
     threshold: dict
     evidence: dict
+    polarity: str | None
     message: str | None
     message_ok: bool | None
     bits: np.ndarray
@@ -404,6 +411,7 @@ class Detection:
             "correlation": self.correlation,
             "ber": self.ber,
             "p_false_positive": self.p_false_positive,
+            "polarity": self.polarity,
             "threshold": self.threshold,
             "evidence": self.evidence,
             "message": self.message,
@@ -620,13 +628,17 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
                 terms = decoding.evidence_terms(extraction.unit_evidence, extraction.bit_of_unit, pilot,
                                                 channels.pilot_slice)
                 decision = statistics.decide(bits[channels.pilot_slice], pilot, terms, false_alarm / len(poses))
-                decoded_message, message_ok = payloads.read_message(key, extraction.scores, channels)
+                # The pilot's evidence gives the sign the message is read with, significant or
+                # not: under the null hypothesis the keyed tag checks by chance 2^-32 whichever
+                # sign the suspect chose, so the tag stays a test of its own.
+                scores = decoding.undo_polarity(extraction.scores, decision.direction)
+                decoded_message, message_ok = payloads.read_message(key, scores, channels)
                 if message_ok:
                     # A message whose keyed tag checks is evidence of its own: by chance 2^-32.
                     decision = statistics.either(decision, 2.0 ** -payloads.TAG_BITS, false_alarm / len(poses))
                 if message is not None:
                     message_verified, message_ok, note = _verify_message(key, message, decoded_message, message_ok,
-                                                                         extraction.scores, channels, false_alarm)
+                                                                         scores, channels, false_alarm)
                     pose_notes += [note] if note else []
             return extraction, decision, decoded_message, message_ok, message_verified, pose_notes
 
@@ -644,10 +656,21 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
         notes += pose_notes
         if len(poses) > 1:
             p_value = min(1.0, len(poses) * decision.p_value)
-            decision = statistics.Decision(bool(p_value <= false_alarm), p_value, decision.correlation, decision.ber,
-                                           decision.p_bits, decision.p_slots, decision.z)
+            decision = decision.with_p_value(p_value, false_alarm)
             reg_report = {**reg_report, "symmetric_poses": len(poses), "symmetric_poses_read": len(readings)}
-        bits = extraction.bits
+        # An inverted copy (the key's pattern with its sign reversed) is read with the sign undone:
+        # its bits, their scores (which trace reads the fingerprints from) and the message.
+        polarity = decision.polarity
+        bit_scores = decoding.undo_polarity(extraction.scores, -1 if polarity == statistics.INVERTED else 1)
+        # The complement of the decoded bits, as the decision's BER counts them.
+        bits = (1 - extraction.bits).astype(np.uint8) if polarity == statistics.INVERTED else extraction.bits
+        sections = extraction.sections
+        if polarity == statistics.INVERTED:
+            # Agreement with the bits as read, sign undone (not with the reversed pattern).
+            sections = [{**section, "agreement": -section["agreement"]} if "agreement" in section else section
+                        for section in sections]
+            notes.append("the copy carries the key's pattern with its sign reversed (polarity inverted: an operator "
+                         "with a negative response, or the mark subtracted twice); its bits are read with the sign undone")
         timing.update({f"extract_{k}": v for k, v in extraction.timing.items()})
         scores = tamper.scores(extraction.vertex_deviation, extraction.tolerance)
         readable = extraction.readable
@@ -659,6 +682,7 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
             correlation=decision.correlation,
             ber=decision.ber,
             p_false_positive=decision.p_value,
+            polarity=polarity,
             evidence={"p_bits": decision.p_bits, "p_slots": decision.p_slots, "z": decision.z, **extraction.findings},
             threshold=statistics.threshold(n_bits, false_alarm),
             message=decoded_message,
@@ -668,7 +692,7 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
             expected_bits=expected,
             tampered_fraction=tamper.tampered_fraction(extraction.vertex_deviation, extraction.tolerance),
             vertex_tamper=scores[welded.inverse] if on_original else scores,
-            sections=extraction.sections,
+            sections=sections,
             registration=reg_report,
             readable_fraction=float(readable.sum() / max(len(readable), 1)),
             warnings=notes,
@@ -677,7 +701,7 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
             suspect=suspect_mesh,
             scheme=chosen.name,
             blind=chosen.blind,
-            bit_scores=extraction.scores,
+            bit_scores=bit_scores,
             vertex_deviation=extraction.vertex_deviation[welded.inverse] if on_original else extraction.vertex_deviation,
             tolerance=extraction.tolerance,
             registered_suspect=(suspect_vertices, suspect_faces),

@@ -567,6 +567,8 @@ def _detect_one(suspect, original, secret, record_path, message, false_alarm, sc
         r = report.registration
         rows = [
             ("verdict", "WATERMARK DETECTED" if report.detected else "not detected"),
+            *([("polarity", "INVERTED (the key's pattern with its sign reversed; bits read with the sign undone)"
+                if report.polarity == "inverted" else "normal")] if report.polarity else []),
             ("correlation", _maybe(report.correlation, ".3f")),
             ("bit error rate", _maybe(report.ber, ".3f")),
             ("p(false positive)", f"{_p_text(report.p_false_positive)} (threshold {false_alarm:g})"),

@@ -5,7 +5,8 @@ goes through the matched filter of the modulation: each bit's score is the sum, 
 that carry it, of ``D`` times the slot's filter weight (``modulation.filter_weights``). The bit
 is 1 where the score is positive. With the expected bits known, every slot also gives one
 evidence term, a key-drawn fair sign times a magnitude under the null hypothesis, which
-``statistics.sign_flip_bound`` turns into a p-value.
+``statistics.sign_flip_bound`` turns into a p-value. A copy that carries the pattern with its
+sign reversed is read with the sign undone (:func:`undo_polarity`) once the decision says so.
 
 Examples
 --------
@@ -41,6 +42,18 @@ def matched_filter(details, weights, bit_of_slot, n_bits, expected_bits=None):
         # Chips are independent fair signs per slot: every slot is a term.
         terms = details * weights * signs[bit_of_slot]
     return scores, terms
+
+
+def undo_polarity(scores, direction):
+    """The bit scores of a copy whose evidence points ``direction`` (+1 as embedded, -1 for the
+    key's pattern with its sign reversed) read with that sign undone; a copy, never the input.
+
+    >>> import numpy as np
+    >>> undo_polarity(np.array([2.0, -1.0]), -1).tolist(), undo_polarity(np.array([2.0, -1.0]), 1).tolist()
+    ([-2.0, 1.0], [2.0, -1.0])
+    """
+    scores = np.asarray(scores, dtype=float)
+    return -scores if direction < 0 else scores.copy()
 
 
 def bits_of(scores):

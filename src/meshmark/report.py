@@ -116,10 +116,14 @@ def describe(detection):
     p_text = statistics.format_p_value(detection.p_false_positive)
     n_bits = len(detection.bits)
     matching = None if detection.expected_bits is None else int(np.sum(detection.bits == detection.expected_bits))
+    polarity = getattr(detection, "polarity", None)
     if detection.detected:
         verdict = "Watermark detected"
         plain = (f"This copy carries the watermark of this key. The chance that a mesh without it (or a wrong key) "
                  f"scores this well is {p_text}, at or below the accepted false-alarm rate of {false_alarm:g}.")
+        if polarity == "inverted":
+            plain += (" It carries the key's pattern with its sign reversed (an operator with a negative response, "
+                      "or the mark subtracted twice), which is as much evidence; its bits are read with the sign undone.")
     else:
         verdict = "No watermark detected"
         plain = (f"The evidence is not strong enough: the chance that a mesh without this watermark scores this well "
@@ -151,6 +155,8 @@ def describe(detection):
     return {
         "verdict": verdict,
         "detected": bool(detection.detected),
+        "polarity": {"inverted": "inverted: the key's pattern with its sign reversed, read with the sign undone",
+                     "normal": "normal: as embedded"}.get(polarity, "n/a (nothing detected)"),
         "plain": plain,
         "p_value": p_text,
         "false_alarm": false_alarm,
@@ -513,11 +519,13 @@ def _null_figure(detection, facts):
     z = (detection.evidence or {}).get("z")
     z_threshold = threshold.get("z")
     if z is not None:
-        top = max(6.0, float(z) * 1.1 if np.isfinite(z) else 6.0, (z_threshold or 0) * 1.1)
+        top = max(6.0, abs(float(z)) * 1.1 if np.isfinite(z) else 6.0, (z_threshold or 0) * 1.1)
         grid = np.linspace(-top, top, 400)
         figure.add_trace(go.Scatter(x=grid, y=np.exp(-0.5 * grid**2) / math.sqrt(2 * math.pi), mode="lines",
                                     line_color="rgb(150, 150, 170)", name="null (standard normal)"), row=1, col=2)
-        for value, label, colour in ((z, "observed", marks[0][2]), (z_threshold, "threshold", "black")):
+        # The test is two-sided: |z| beyond the threshold on either side decides.
+        for value, label, colour in ((z, "observed", marks[0][2]), (z_threshold, "threshold", "black"),
+                                     (-z_threshold if z_threshold else None, "threshold", "black")):
             if value is not None and np.isfinite(value):
                 figure.add_vline(x=value, line_color=colour, line_width=3,
                                  line_dash="solid" if label == "observed" else "dash",
@@ -634,6 +642,7 @@ def _page(title, facts, figures, still, plotly_js):
     verdict_class = "yes" if facts["detected"] else "no"
     rows = [
         ("verdict", facts["verdict"]),
+        ("polarity", facts["polarity"]),
         ("p(false positive)", f"{facts['p_value']} (accepted false-alarm rate {facts['false_alarm']:g})"),
         ("bits", facts["bits"]),
         ("correlation / bit error rate", f"{facts['correlation']} / {facts['ber']}"),

@@ -1,7 +1,8 @@
 """Detection statistics: correlation, bit error rate, and the exact false-positive probability."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import special
@@ -70,21 +71,46 @@ def calibrate_threshold(length=100, sequences=1000, embedded=500, seed=0):
     return float(correlation.max())
 
 
-def sign_flip_bound(terms):
+def sign_flip_bound(terms, two_sided=False):
     """Upper bound on the false-positive probability of a sum of evidence terms.
 
     Under the null hypothesis (unmarked mesh, or a key other than the embedder's) each term is
     ``eps * |term|`` with ``eps`` an independent fair sign drawn by the key, whatever the
     magnitudes. Hoeffding's inequality then bounds the self-normalised sum
-    ``z = sum(terms) / sqrt(sum(terms**2))``: ``P(z >= t) <= exp(-t**2 / 2)``. Returns
-    ``(z, bound)``.
+    ``z = sum(terms) / sqrt(sum(terms**2))``: ``P(z >= t) <= exp(-t**2 / 2)``. The null
+    distribution of ``z`` is symmetric (flipping every sign is as likely), so
+    ``P(|z| >= t) <= 2 exp(-t**2 / 2)`` holds as exactly: with ``two_sided`` that is the bound,
+    and a strongly negative ``z`` (the key's pattern with its sign reversed) is evidence too.
+    Returns ``(z, bound)``.
+
+    >>> sign_flip_bound([1.0, 1.0, 1.0, 1.0])[1] == math.exp(-2.0)
+    True
+    >>> sign_flip_bound([-1.0, -1.0, -1.0, -1.0], two_sided=True)[1] == 2 * math.exp(-2.0)
+    True
     """
     terms = np.asarray(terms, dtype=float)
     energy = float(np.sqrt(np.sum(terms**2)))
     if energy == 0:
         return 0.0, 1.0
     z = float(terms.sum() / energy)
+    if two_sided:
+        return z, float(min(1.0, 2.0 * np.exp(-0.5 * z * z)))
     return z, float(np.exp(-0.5 * z * z)) if z > 0 else 1.0
+
+
+def two_sided_bit_probability(matching, total):
+    """Probability that ``total`` fair coins match the expected bits at least as unevenly as
+    ``matching`` do, in either direction (as many or more matches, or as many or more
+    mismatches): the exact two-sided binomial tail, ``min(1, 2 P(X >= max(m, n - m)))``.
+
+    >>> two_sided_bit_probability(16, 16) == two_sided_bit_probability(0, 16) == 2.0 ** -15
+    True
+    >>> two_sided_bit_probability(8, 16)
+    1.0
+    """
+    if total <= 0:
+        return 1.0
+    return float(min(1.0, 2.0 * false_positive_probability(max(matching, total - matching), total)))
 
 
 def combined_p_value(*p_values):
@@ -93,20 +119,33 @@ def combined_p_value(*p_values):
 
 
 def threshold(n_bits, false_alarm):
-    """The decision threshold at a false-alarm rate: the fewest matching bits, the equivalent
-    correlation, and the slot-level z that the Hoeffding bound needs."""
-    needed = bits_needed(n_bits, false_alarm)
+    """The decision threshold at a false-alarm rate: the fewest matching bits (or, for an
+    inverted copy, mismatching ones), the equivalent correlation, and the slot-level ``|z|``
+    that the two-sided Hoeffding bound needs. Each test alone decides when twice its two-sided
+    p-value (Bonferroni over the two) is at most ``false_alarm``."""
+    needed = bits_needed(n_bits, false_alarm / 4.0)  # 2 (Bonferroni) x 2 (two-sided) x the tail
     return {
         "false_alarm": false_alarm,
         "min_matching_bits": needed,
         "correlation": 2.0 * needed / n_bits - 1.0,
-        "z": float(np.sqrt(2.0 * np.log(2.0 / false_alarm))),
+        "z": float(np.sqrt(2.0 * np.log(4.0 / false_alarm))),
     }
+
+
+#: The two polarities a detected copy can carry the key's pattern with.
+NORMAL, INVERTED = "normal", "inverted"
 
 
 @dataclass
 class Decision:
-    """The verdict on one suspect for one key, and the evidence it rests on."""
+    """The verdict on one suspect for one key, and the evidence it rests on.
+
+    ``direction`` is the sign of the evidence of the test that decides (the smaller two-sided
+    p-value): +1 where the copy agrees with the key's pattern, -1 where it carries the pattern
+    with its sign reversed. A detected copy's ``polarity`` says which; ``ber`` and
+    ``correlation`` are those of the bits read with that sign undone (the complement of the
+    decoded bits for an inverted copy), and of the bits as decoded when nothing is detected.
+    """
 
     detected: bool
     p_value: float
@@ -115,33 +154,69 @@ class Decision:
     p_bits: float | None = None
     p_slots: float | None = None
     z: float | None = None
+    direction: int = 1
+
+    @property
+    def polarity(self):
+        """``"normal"`` or ``"inverted"`` for a detected copy, None otherwise (no mark, no sign)."""
+        if not self.detected:
+            return None
+        return INVERTED if self.direction < 0 else NORMAL
+
+    @property
+    def inverted(self):
+        return self.polarity == INVERTED
+
+    def with_p_value(self, p_value, false_alarm):
+        """The same evidence under another p-value (a Bonferroni correction, a second test):
+        detected again against ``false_alarm``, its BER and correlation read with the sign undone
+        only if it is detected inverted now."""
+        detected = bool(p_value <= false_alarm)
+        changed = replace(self, detected=detected, p_value=p_value)
+        if changed.inverted != self.inverted and self.ber is not None:
+            changed.ber, changed.correlation = 1.0 - self.ber, -self.correlation
+        return changed
 
 
 def decide(bits, expected_bits, terms, false_alarm):
     """The decision rule: detected when the p-value is at most ``false_alarm``.
 
-    The p-value combines (Bonferroni) the exact binomial tail of the decoded ``bits`` that match
-    the known ``expected_bits`` and the Hoeffding bound of the unit-level evidence ``terms`` of
-    those bits. Without known bits there is no evidence: not detected, p-value 1.
+    The p-value combines (Bonferroni) the exact two-sided binomial tail of the decoded ``bits``
+    that match the known ``expected_bits`` and the two-sided Hoeffding bound of the unit-level
+    evidence ``terms`` of those bits. Both null distributions are symmetric, so a copy carrying
+    the key's pattern with its sign reversed (an attacker's operator with a negative response,
+    or ``2 x original - marked``) is detected as surely as one carrying it as embedded, and said
+    to be inverted (``Decision.polarity``). Without known bits there is no evidence: not
+    detected, p-value 1.
 
     Examples
     --------
     >>> import numpy as np
     >>> bits = np.ones(64, dtype=np.uint8)
     >>> d = decide(bits, bits, np.ones(640), 1e-6)
-    >>> d.detected, d.ber, round(-np.log2(d.p_bits)), d.p_value == 2 * min(d.p_bits, d.p_slots)
-    (True, 0.0, 64, True)
+    >>> d.detected, d.polarity, d.ber, round(-np.log2(d.p_bits)), d.p_value == 2 * min(d.p_bits, d.p_slots)
+    (True, 'normal', 0.0, 63, True)
+    >>> d = decide(1 - bits, bits, -np.ones(640), 1e-6)
+    >>> d.detected, d.polarity, d.ber
+    (True, 'inverted', 0.0)
     >>> decide(bits, None, None, 1e-6).detected
     False
     """
     if expected_bits is None or terms is None:
         return Decision(False, 1.0, None, None)
+    total = len(expected_bits)
     matching = int((np.asarray(bits) == np.asarray(expected_bits)).sum())
-    p_bits = false_positive_probability(matching, len(expected_bits))
-    z, p_slots = sign_flip_bound(terms)
+    p_bits = two_sided_bit_probability(matching, total)
+    z, p_slots = sign_flip_bound(terms, two_sided=True)
     p_value = combined_p_value(p_bits, p_slots)
-    return Decision(bool(p_value <= false_alarm), p_value, pearson(bits, expected_bits),
-                    bit_error_rate(bits, expected_bits), p_bits, p_slots, z)
+    # The sign of the evidence that decides; a tie goes to the slots, the finer test.
+    if p_slots <= p_bits:
+        direction = -1 if z < 0 else 1
+    else:
+        direction = -1 if 2 * matching < total else 1
+    read = Decision(False, 1.0, pearson(bits, expected_bits), bit_error_rate(bits, expected_bits),
+                    p_bits, p_slots, z, direction)
+    return read.with_p_value(p_value, false_alarm)
 
 
 def accuse(scores, fingerprints, false_alarm):
@@ -187,7 +262,8 @@ def accuse(scores, fingerprints, false_alarm):
 def either(decision, p_other, false_alarm):
     """``decision`` widened by a second, independent test of the same null hypothesis whose
     p-value is ``p_other`` (for a message payload: its keyed tag checks, 2^-32 by chance): the
-    Bonferroni p-value of the two, so that either test may decide.
+    Bonferroni p-value of the two, so that either test may decide. The polarity stays the one
+    ``decision``'s evidence points to (the message was read with it).
 
     Examples
     --------
@@ -195,6 +271,4 @@ def either(decision, p_other, false_alarm):
     >>> either(weak, 2.0 ** -32, 1e-6).detected, either(weak, 2.0 ** -32, 1e-6).p_value == 2 ** -31
     (True, True)
     """
-    p_value = combined_p_value(decision.p_value, p_other)
-    return Decision(bool(p_value <= false_alarm), p_value, decision.correlation, decision.ber,
-                    decision.p_bits, decision.p_slots, decision.z)
+    return decision.with_p_value(combined_p_value(decision.p_value, p_other), false_alarm)
