@@ -9,9 +9,10 @@ attacked; and the owner's watermarked copy, attacked), the suspect is registered
 once (the key-independent, slow part of detection), then decoded with ``--keys`` random keys that
 are not the owner's (cheap). Every decode is one trial under the null hypothesis "this suspect
 does not carry this key's mark". The statistics are exactly those of ``meshmark.detect``
-(checked once per mesh against a full call): ``p_bits`` (exact binomial tail of the matching
-bits), ``z`` and ``p_slots`` (Hoeffding bound of the slot correlation), their Bonferroni
-combination ``p_false_positive``, and the Pearson correlation of the bits.
+(checked once per mesh against a full call): ``p_bits`` (exact two-sided binomial tail of the
+matching bits), ``z`` and ``p_slots`` (two-sided Hoeffding bound of the slot correlation), their
+Bonferroni combination ``p_false_positive``, and the Pearson correlation of the bits; a trial
+whose evidence would be detected inverted counts as a false alarm like any other.
 
 Prints Markdown tables: the null distributions, the empirical false-positive rate at several
 thresholds beside the analytic probability, a breakdown per attack, the owner's own key for
@@ -90,16 +91,16 @@ def evidence(scheme, layout, sample, key, n_bits, params):
     """
     expected = payload.key_bits(key, n_bits).bits
     extraction = scheme.decode(layout, sample, key, n_bits, params, expected_bits=expected)
-    matching = int((extraction.bits == expected).sum())
-    p_bits = statistics.false_positive_probability(matching, n_bits)
-    z, p_slots = statistics.sign_flip_bound(extraction.terms)
+    # The library's own decision (two-sided tests; the bits as decoded, sign not undone).
+    decision = statistics.decide(extraction.bits, expected, extraction.terms, 1e-6)
     return {
-        "matching": matching,
-        "p_bits": p_bits,
-        "z": z,
-        "p_slots": p_slots,
-        "p": statistics.combined_p_value(p_bits, p_slots),
+        "matching": int((extraction.bits == expected).sum()),
+        "p_bits": decision.p_bits,
+        "z": decision.z,
+        "p_slots": decision.p_slots,
+        "p": decision.p_value,
         "correlation": statistics.pearson(extraction.bits, expected),
+        "inverted": decision.inverted,
     }
 
 
@@ -203,10 +204,12 @@ def message_decision(scheme, layout, sample, key, channels, params):
     pilot = payload.key_bits(key, channels.pilot).bits
     terms = decoding.evidence_terms(extraction.unit_evidence, extraction.bit_of_unit, pilot, channels.pilot_slice)
     decision = statistics.decide(extraction.bits[channels.pilot_slice], pilot, terms, MESSAGE_FALSE_ALARM)
-    message, ok = payload.read_message(key, extraction.scores, channels)
+    # As meshmark.detect does: the message read with the sign the pilot's evidence points to.
+    scores = decoding.undo_polarity(extraction.scores, decision.direction)
+    message, ok = payload.read_message(key, scores, channels)
     if ok:  # as meshmark.detect does: a checked keyed tag is evidence of its own
         decision = statistics.either(decision, 2.0 ** -payload.TAG_BITS, MESSAGE_FALSE_ALARM)
-    return decision, message, ok, extraction.scores
+    return decision, message, ok, scores
 
 
 def message_null(scheme, welded, copy, moved, moved_faces, suspect, original, cell, n_keys, n_messages, check):
@@ -303,15 +306,19 @@ def print_messages(trials, copies_seen):
 
 
 def exact_bits_rate(n_bits, threshold):
-    """P(p_bits <= threshold) under the null: each bit a fair coin (exact, discrete)."""
+    """P(p_bits <= threshold) under the null: each bit a fair coin (exact, discrete; p_bits the
+    two-sided tail)."""
     matching = np.arange(n_bits + 1)
-    tail = stats.binom.sf(matching - 1, n_bits, 0.5)
+    tail = np.minimum(1.0, 2.0 * stats.binom.sf(np.maximum(matching, n_bits - matching) - 1, n_bits, 0.5))
     return float(stats.binom.pmf(matching, n_bits, 0.5)[tail <= threshold].sum())
 
 
 def gaussian_slots_rate(threshold):
-    """P(p_slots <= threshold) if z were standard normal (its large-sample law under the null)."""
-    return float(stats.norm.sf(np.sqrt(2.0 * np.log(1.0 / threshold))))
+    """P(p_slots <= threshold) if z were standard normal (its large-sample law under the null;
+    p_slots = 2 exp(-z^2 / 2), two-sided)."""
+    if threshold >= 2.0:
+        return 1.0
+    return float(2.0 * stats.norm.sf(np.sqrt(2.0 * np.log(2.0 / threshold))))
 
 
 def upper_95(count, total):
@@ -336,14 +343,14 @@ def fmt_p(p):
 
 def print_distributions(null):
     print("### Null distributions (unmarked meshes and wrong keys)\n")
-    print("| payload | trials | z mean | z sd | z 99.9 % | z max | correlation sd (1/sqrt(bits)) | "
+    print("| payload | trials | z mean | z sd | z min | z 99.9 % | z max | correlation sd (1/sqrt(bits)) | "
           "correlation max | min p_bits | min p_slots | min p_false_positive |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n_bits in sorted({t["bits"] for t in null}, reverse=True):
         rows = [t for t in null if t["bits"] == n_bits]
         z = np.array([t["z"] for t in rows])
         c = np.array([t["correlation"] for t in rows])
-        print(f"| {n_bits} bits | {len(rows):,} | {z.mean():+.3f} | {z.std():.3f} | {np.quantile(z, 0.999):.2f} | "
+        print(f"| {n_bits} bits | {len(rows):,} | {z.mean():+.3f} | {z.std():.3f} | {z.min():.2f} | {np.quantile(z, 0.999):.2f} | "
               f"{z.max():.2f} | {c.std():.3f} ({1 / np.sqrt(n_bits):.3f}) | {c.max():.3f} | "
               f"{fmt(min(t['p_bits'] for t in rows))} | {fmt(min(t['p_slots'] for t in rows))} | "
               f"{fmt(min(t['p'] for t in rows))} |")
@@ -357,7 +364,7 @@ def print_rates(null):
     total = len(null)
     print("### Empirical false-positive rate beside the analytic probability\n")
     print("`p_false_positive <= t` is the verdict; its analytic bound is t (a valid p-value). The "
-          "bit test alone has an exact binomial law; the slot test alone is bounded by t (Hoeffding) "
+          "bit test alone has an exact (two-sided) binomial law; the slot test alone is bounded by t (two-sided Hoeffding) "
           "and is about the normal tail when z is near-Gaussian.\n")
     print("| threshold t | verdict: observed | rate | 95 % upper | analytic bound | "
           "p_bits <= t: observed | exact expected | p_slots <= t: observed | Gaussian expected | agree |")
