@@ -1,7 +1,6 @@
 """Detection statistics: correlation, bit error rate, and the exact false-positive probability."""
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -83,9 +82,9 @@ def sign_flip_bound(terms, two_sided=False):
     and a strongly negative ``z`` (the key's pattern with its sign reversed) is evidence too.
     Returns ``(z, bound)``.
 
-    >>> sign_flip_bound([1.0, 1.0, 1.0, 1.0])[1] == math.exp(-2.0)
+    >>> bool(sign_flip_bound([1.0, 1.0, 1.0, 1.0])[1] == np.exp(-2.0))
     True
-    >>> sign_flip_bound([-1.0, -1.0, -1.0, -1.0], two_sided=True)[1] == 2 * math.exp(-2.0)
+    >>> bool(sign_flip_bound([-1.0, -1.0, -1.0, -1.0], two_sided=True)[1] == 2 * np.exp(-2.0))
     True
     """
     terms = np.asarray(terms, dtype=float)
@@ -227,6 +226,9 @@ def accuse(scores, fingerprints, false_alarm):
 
     Under "copy c is not in the suspect" its fingerprint bits are fair coins independent of the
     suspect (drawn from the key and c's message), whoever else colluded, so each bound is exact.
+    The scores are the detection's with its polarity undone (an inverted copy's negated): that
+    sign comes from the pilot, which c's fingerprint does not depend on, so the one-sided bound
+    stays exact for every innocent copy.
 
     Parameters
     ----------
