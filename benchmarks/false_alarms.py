@@ -441,9 +441,10 @@ def print_calibration(seeds=5):
 
 
 def bit_threshold(n_bits, false_alarm):
-    needed = statistics.bits_needed(n_bits, false_alarm)
+    # The decision's bit test alone: 2 (Bonferroni) x its two-sided tail <= false_alarm.
+    needed = statistics.threshold(n_bits, false_alarm)["min_matching_bits"]
     if needed > n_bits:
-        return f"{n_bits} bits: out of reach (2^-{n_bits} > {false_alarm:g}; the slot test decides)"
+        return f"{n_bits} bits: out of reach (2^-{n_bits - 2} > {false_alarm:g}; the slot test decides)"
     return f"{n_bits} bits: {needed} matching (correlation {2 * needed / n_bits - 1:.3f})"
 
 

@@ -157,7 +157,8 @@ def calibration_markdown(rows=(), *, seeds=5):
         matching = math.ceil(length * (1 + PAPER_THRESHOLD) / 2)
         p = statistics.false_positive_probability(matching, length)
         pairs = 500 * 999
-        needed = statistics.bits_needed(length, FALSE_ALARM)
+        # What the decision's bit test alone needs (two-sided, with the Bonferroni factor).
+        needed = statistics.threshold(length, FALSE_ALARM)["min_matching_bits"]
         any_pair = -math.expm1(pairs * math.log1p(-p))  # 1 - (1 - p)^pairs without rounding to 1
         body.append([length, f"{min(seen):.3f} – {max(seen):.3f}", f"{p:.2e}", f"{any_pair:.3g}",
                      needed if needed <= length else "impossible",
