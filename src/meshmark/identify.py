@@ -96,7 +96,8 @@ class Identification:
         """The usual detection fields (those of :attr:`detection`, its p-value corrected) plus
         ``original``, ``candidates``, ``tried`` and ``p_false_positive_uncorrected``."""
         out = dict(self.detection) if self.detection is not None else {
-            "detected": False, "p_false_positive": 1.0, "correlation": None, "ber": None, "message": None}
+            "detected": False, "p_false_positive": 1.0, "polarity": None, "correlation": None, "ber": None,
+            "message": None}
         out.update(input=self.suspect, original=self.original, detected=self.detected, candidates=self.candidates,
                    tried=self.tried, ran=self.ran)
         out.setdefault("p_false_positive_uncorrected", out.get("p_false_positive"))
