@@ -56,6 +56,18 @@ def test_the_report_says_the_verdict_p_value_threshold_and_provenance_in_words(c
     assert KEY not in html  # the key itself never appears
 
 
+def test_the_report_of_a_copy_carrying_the_mark_reversed_says_it_is_inverted_and_counts_the_bits_undone(tmp_path):
+    vertices, faces = demo_mesh(subdivisions=4)
+    marked = meshmark.embed((vertices, faces), KEY, bits=32, measure=False)
+    detection = meshmark.detect((2 * vertices - marked.vertices, faces), (vertices, faces), KEY, record=marked.record)
+    assert detection.detected and detection.polarity == "inverted"
+    facts = report.describe(detection)
+    assert facts["polarity"].startswith("inverted") and "sign reversed" in facts["plain"]
+    assert facts["matching"] == 32  # every bit agrees once the sign is undone
+    html = detection.write_report(tmp_path / "inverted.html").read_text(encoding="utf-8")
+    assert "inverted: the key&#x27;s pattern with its sign reversed" in html
+
+
 def test_the_report_is_one_file_with_everything_inline(cropped):
     html = cropped.html
     assert not re.search(r"<(script|link|img|iframe)[^>]+(src|href)=[\"'](?!data:)", html, re.I)
