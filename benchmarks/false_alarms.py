@@ -92,7 +92,7 @@ def evidence(scheme, layout, sample, key, n_bits, params):
     expected = payload.key_bits(key, n_bits).bits
     extraction = scheme.decode(layout, sample, key, n_bits, params, expected_bits=expected)
     # The library's own decision (two-sided tests; the bits as decoded, sign not undone).
-    decision = statistics.decide(extraction.bits, expected, extraction.terms, 1e-6)
+    decision = statistics.decide(extraction.bits, expected, extraction.terms, 1e-6, erased=extraction.scores == 0)
     return {
         "matching": int((extraction.bits == expected).sum()),
         "p_bits": decision.p_bits,
@@ -203,7 +203,8 @@ def message_decision(scheme, layout, sample, key, channels, params):
     extraction = scheme.decode(layout, sample, key, channels.total, params)
     pilot = payload.key_bits(key, channels.pilot).bits
     terms = decoding.evidence_terms(extraction.unit_evidence, extraction.bit_of_unit, pilot, channels.pilot_slice)
-    decision = statistics.decide(extraction.bits[channels.pilot_slice], pilot, terms, MESSAGE_FALSE_ALARM)
+    decision = statistics.decide(extraction.bits[channels.pilot_slice], pilot, terms, MESSAGE_FALSE_ALARM,
+                                 erased=extraction.scores[channels.pilot_slice] == 0)
     # As meshmark.detect does: the message read with the sign the pilot's evidence points to.
     scores = decoding.undo_polarity(extraction.scores, decision.direction)
     message, ok = payload.read_message(key, scores, channels)

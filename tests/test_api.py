@@ -174,10 +174,10 @@ def test_a_message_copy_carrying_the_mark_reversed_reads_its_message(inverted_co
 def test_an_exact_copy_of_an_unmarked_mesh_is_not_detected_and_has_no_polarity(inverted_copies):
     (v, f), marked, _ = inverted_copies
     report = meshmark.detect((v.copy(), f), (v, f), KEY, record=marked.record)
-    # Every score is exactly zero (no slot evidence, z = 0); the bits all read 0, so the bit
-    # test sees only how many of the key's bits are 0, a fair count over keys.
+    # Every score is exactly zero (no slot evidence, z = 0): every bit is an erasure, not a 0
+    # matched against the key's bits, so there is no evidence at all.
     assert not report.detected and report.polarity is None and report.evidence["z"] == 0.0
-    assert report.evidence["p_slots"] == 1.0 and report.p_false_positive > 1e-3
+    assert report.evidence["p_slots"] == 1.0 and report.evidence["p_bits"] == 1.0 and report.p_false_positive == 1.0
     assert report.to_dict()["polarity"] is None
 
 
@@ -294,7 +294,7 @@ def test_a_message_whose_tag_checks_is_evidence_when_the_pilot_falls_short(messa
 
     (v, f), marked = message_copy
     weak = statistics.Decision(False, 1e-3, 0.2, 0.4, 1e-3, 0.5, 1.0)
-    monkeypatch.setattr(statistics, "decide", lambda *args: weak)
+    monkeypatch.setattr(statistics, "decide", lambda *args, **kwargs: weak)
     report = meshmark.detect((marked.vertices, f), (v, f), KEY, record=marked.record)
     assert report.message == "ACME 2026" and report.message_ok
     assert report.detected and report.p_false_positive == 2.0 ** -31

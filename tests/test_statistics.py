@@ -346,3 +346,16 @@ def test_decide_without_known_bits_has_no_evidence():
     bits = np.ones(64, dtype=np.uint8)
     failed = statistics.decide(bits, None, None, 1e-6)
     assert failed.detected is False and failed.p_value == 1.0
+
+
+def test_erased_bits_are_left_out_of_the_bit_test_and_the_rest_keep_their_tail():
+    expected = np.array([0, 1] * 32, dtype=np.uint8)
+    decoded = expected.copy()
+    erased = np.zeros(64, dtype=bool)
+    erased[:32] = True
+    decoded[:32] = 0  # an erased bit reads 0 whatever the key's bit
+    decision = statistics.decide(decoded, expected, [0.0], 1e-6, erased=erased)
+    # 32 counted bits, all matching: the two-sided tail of 32 fair coins, not of 64.
+    assert decision.p_bits == statistics.two_sided_bit_probability(32, 32)
+    # BER still counts every bit the user asked about.
+    assert decision.ber == statistics.bit_error_rate(decoded, expected)

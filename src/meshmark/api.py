@@ -618,7 +618,8 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
             pose_notes = []
             decoded_message = message_ok = message_verified = None
             if kind == "key":
-                decision = statistics.decide(bits, expected, extraction.terms, false_alarm / len(poses))
+                decision = statistics.decide(bits, expected, extraction.terms, false_alarm / len(poses),
+                                             erased=extraction.scores == 0)
                 if message is not None:
                     pose_notes.append("the copy carries a key payload, not a message; --message was not checked")
             else:
@@ -627,7 +628,8 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
                 pilot = payloads.key_bits(key, channels.pilot).bits
                 terms = decoding.evidence_terms(extraction.unit_evidence, extraction.bit_of_unit, pilot,
                                                 channels.pilot_slice)
-                decision = statistics.decide(bits[channels.pilot_slice], pilot, terms, false_alarm / len(poses))
+                decision = statistics.decide(bits[channels.pilot_slice], pilot, terms, false_alarm / len(poses),
+                                             erased=extraction.scores[channels.pilot_slice] == 0)
                 # The pilot's evidence gives the sign the message is read with, significant or
                 # not: under the null hypothesis the keyed tag checks by chance 2^-32 whichever
                 # sign the suspect chose, so the tag stays a test of its own.

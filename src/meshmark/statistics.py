@@ -177,7 +177,7 @@ class Decision:
         return changed
 
 
-def decide(bits, expected_bits, terms, false_alarm):
+def decide(bits, expected_bits, terms, false_alarm, erased=None):
     """The decision rule: detected when the p-value is at most ``false_alarm``.
 
     The p-value combines (Bonferroni) the exact two-sided binomial tail of the decoded ``bits``
@@ -187,6 +187,12 @@ def decide(bits, expected_bits, terms, false_alarm):
     or ``2 x original - marked``) is detected as surely as one carrying it as embedded, and said
     to be inverted (``Decision.polarity``). Without known bits there is no evidence: not
     detected, p-value 1.
+
+    ``erased`` (a mask of the bits) marks bits whose score is exactly zero (none of their slots
+    read anything): the bit test counts only the others. An erased bit decodes as 0 whatever the
+    key's bit, so counting it would make an exact unmarked copy's p depend on how many of the
+    key's bits are 0; the bits left are fair coins under the null hypothesis, so the tail stays
+    exact. ``ber`` and ``correlation`` still count every bit.
 
     Examples
     --------
@@ -200,11 +206,15 @@ def decide(bits, expected_bits, terms, false_alarm):
     (True, 'inverted', 0.0)
     >>> decide(bits, None, None, 1e-6).detected
     False
+    >>> zero = np.zeros(64, dtype=np.uint8)  # an exact unmarked copy: every score 0, every bit 0
+    >>> decide(zero, bits, np.zeros(640), 1e-6, erased=np.ones(64, bool)).p_value
+    1.0
     """
     if expected_bits is None or terms is None:
         return Decision(False, 1.0, None, None)
-    total = len(expected_bits)
-    matching = int((np.asarray(bits) == np.asarray(expected_bits)).sum())
+    counted = np.ones(len(expected_bits), dtype=bool) if erased is None else ~np.asarray(erased, dtype=bool)
+    total = int(counted.sum())
+    matching = int(((np.asarray(bits) == np.asarray(expected_bits)) & counted).sum())
     p_bits = two_sided_bit_probability(matching, total)
     z, p_slots = sign_flip_bound(terms, two_sided=True)
     p_value = combined_p_value(p_bits, p_slots)
