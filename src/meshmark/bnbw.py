@@ -122,13 +122,14 @@ def hartley_judd(values, order=4):
     span = values[-1] - values[0]
     rise = np.divide(steps, span, out=steps) if span > 0 else np.zeros(n - 1)
     chords = np.hypot(1.0 / max(n - 1, 1), rise, out=rise)
-    # Sums written in place of the arrays they are built from (no concatenated copies).
-    cumulative = np.empty(n)
+    # Sums written in place of the arrays they are built from (no concatenated copies, and
+    # the chords' running sums in the knots' own array: one fresh array fewer).
+    knots = np.empty(n + order)
+    cumulative = knots[:n]
     cumulative[0] = 0.0
     np.cumsum(chords, out=cumulative[1:])
     spans = np.subtract(cumulative[order - 1 :], cumulative[: n - order + 1], out=chords[: n - order + 1])
-    knots = np.empty(n + order)
-    positions = np.cumsum(spans, out=cumulative[: n - order + 1])
+    positions = np.cumsum(spans, out=spans)
     knots[:order] = 0.0
     np.divide(positions[:-1], positions[-1], out=knots[order:n])
     knots[n:] = 1.0
@@ -179,6 +180,50 @@ def _coarsen_packed(fine, n_fine, order):
     return np.concatenate(coarse), order + (n_fine - order) // 2
 
 
+class _Arena:
+    """One allocation for the operators of a basis, handed out as arrays on request.
+
+    The operators of a long sequence are some 200 bytes per value, first written when built,
+    and memory fresh from the system costs more to touch the first time than to compute in
+    (the kernel maps and zeroes every page). One large block holds them all: the kernel backs it
+    with 2 MB pages where it can (transparent huge pages; numpy asks for them on large arrays),
+    some 4 x cheaper per byte than the 4 kB pages of smaller blocks (10^6 values, by hand:
+    0.23 ns per byte for a fresh 32 MB array against 0.6-0.7 for fresh 4 MB ones). Room
+    reserved for an operator never built is never touched, so it costs no memory. Requests
+    beyond the room left get arrays of their own.
+
+    Parameters
+    ----------
+    nbytes : int
+        Room to reserve.
+    """
+
+    ALIGN = 64  # every array on a cache line
+
+    def __init__(self, nbytes):
+        self._buffer = np.empty(max(int(nbytes), 0), dtype=np.uint8)
+        self._used = 0
+
+    def empty(self, shape, dtype=float, order="C"):
+        """An uninitialised array from the arena (``np.empty``'s arguments)."""
+        dtype = np.dtype(dtype)
+        shape = (shape,) if isinstance(shape, (int, np.integer)) else tuple(shape)
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        start = -(-self._used // self.ALIGN) * self.ALIGN
+        if start + nbytes > self._buffer.size:
+            return np.empty(shape, dtype=dtype, order=order)
+        self._used = start + nbytes
+        return self._buffer[start:start + nbytes].view(dtype).reshape(shape, order=order)
+
+    @staticmethod
+    def size(order, n_fine, n_coarse):
+        """Bytes a level's operators take: ``P`` (entries and first columns), ``Q`` and the
+        two factors (and for alignment a little more)."""
+        n_detail = n_fine - n_coarse
+        floats = order * n_fine + (order + 1) * n_detail + order * n_coarse + (order // 2 + 1) * n_detail
+        return 8 * (floats + n_fine) + 8 * _Arena.ALIGN
+
+
 class _Level:
     """One analysis step of one or more sequences packed end to end, in banded form.
 
@@ -195,13 +240,17 @@ class _Level:
     n_fine, n_coarse : ndarray of int
         Number of values of each sequence on the fine and on the coarse knots.
     order : int
+    arena : _Arena, optional
+        Where the operators' arrays are allocated (by default each on its own).
     """
 
-    def __init__(self, coarse, fine, n_fine, n_coarse, order):
+    def __init__(self, coarse, fine, n_fine, n_coarse, order, arena=None):
         self.order = order
         self.n_fine = int(n_fine.sum())
         self.n_coarse = int(n_coarse.sum())
-        self.p_entries, self.p_first, self.p_runs = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order)
+        self._empty = np.empty if arena is None else arena.empty
+        self.p_entries, self.p_first, self.p_runs = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order,
+                                                                         self._empty)
         n_detail = n_fine - n_coarse
         self._sizes = (n_fine, n_detail)
         self.single = len(n_fine) == 1  # windows 0, 2, 4, ...: strided slices, no index arrays
@@ -241,15 +290,20 @@ class _Level:
 
     @cached_property
     def q_entries(self):
-        return _detail_columns(self.p_entries, self.p_first, self.window, self.typical, self.order, self.p_runs)
+        # One sequence's windows as a range (len, slices and items are all that is read).
+        window = range(0, 2 * self.n_detail, 2) if self.single else self.window
+        return _detail_columns(self.p_entries, self.p_first, window, self.typical, self.order, self.p_runs,
+                               self._empty)
 
     @cached_property
     def p_cholesky(self):
-        return _cholesky(_banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order))
+        return _cholesky(_banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order,
+                                        self._empty))
 
     @cached_property
     def q_cholesky(self):
-        return _cholesky(_banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order))
+        return _cholesky(_banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order,
+                                        self._empty))
 
     def p_matrix(self):
         k = self.order
@@ -410,7 +464,7 @@ def _cholesky(gram):
     return factor
 
 
-def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
+def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order, empty=np.empty):
     """Non-zeros of each row of the knot-insertion matrix P, by the Oslo algorithm.
 
     Row ``i`` holds the discrete B-splines of the coarse knots at the fine knots
@@ -430,8 +484,8 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     fine_starts, coarse_starts = _starts(n_fine), _starts(n_coarse)
     # Sequence s's knots follow the order + n knots of each sequence before it.
     coarse_base = coarse_starts + order * np.arange(len(n_coarse))
-    entries = np.empty((order, n))
-    first = np.empty(n, dtype=np.int64)
+    entries = empty((order, n))
+    first = empty(n, dtype=np.int64)
     # Away from its ends, a sequence's rows come in pairs (local rows order - 1 + 2s and
     # order + 2s) on the same coarse interval mu = degree + s: the pairs' coarse knots are
     # contiguous slices (no gathers) and their spans serve both rows. Sequences of at least
@@ -589,7 +643,7 @@ def _known_weights(x, nearby, fine_knot, p0, order, t0, t1):
     return known
 
 
-def _detail_columns(p_entries, p_first, window, typical_window, order, runs=()):
+def _detail_columns(p_entries, p_first, window, typical_window, order, runs=(), empty=np.empty):
     """Columns of Q: for each window of ``order + 1`` fine rows starting at ``window[j]``, the
     unit null vector of that window of ``P.T`` (``order`` coarse columns by ``order + 1`` rows),
     oriented with a positive last entry. Returns ``(order + 1, n_detail)``, computed ``BLOCK``
@@ -602,7 +656,7 @@ def _detail_columns(p_entries, p_first, window, typical_window, order, runs=()):
     t = window[typical_window]
     t_start = p_first[t] + int(np.argmax(p_entries[:, t] != 0))
     typical = np.array([p_first[t + a] for a in range(k + 1)]) - t_start
-    out = np.empty((k + 1, m))
+    out = empty((k + 1, m))
     for j0 in range(0, m, BLOCK):
         j1 = min(j0 + BLOCK, m)
         _null_vectors(p_entries, p_first, window[j0:j1], typical, k, out[:, j0:j1], runs)
@@ -781,12 +835,12 @@ def _eliminate_pivoting(system, zero, order, m, out):
     _normalise(_back_substitute(system, zero, k, m), out)
 
 
-def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
+def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order, empty=np.empty):
     """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
     k = order
     # Fortran order, as LAPACK takes it (no copy); each block of columns is summed in a
     # contiguous block (in cache) and then copied in.
-    bands = np.empty((n_coarse, k)).T
+    bands = empty((n_coarse, k)).T
     block, start = None, None
     for j0, j1, c, r0, r1, nonzero in column_terms:
         if j0 != start:
@@ -869,7 +923,7 @@ def _column_blocks(p_first, n_coarse, order):
         yield int(edges[b]), int(edges[b + 1]), [(bounds[c][b], bounds[c][b + 1]) for c in range(order)]
 
 
-def _banded_gram_q(q_entries, remaining, order):
+def _banded_gram_q(q_entries, remaining, order, empty=np.empty):
     """Lower banded form of Q.T Q: columns j and j + d overlap on order + 1 - 2d fine rows when
     they belong to the same packed sequence (``remaining[j] >= d``), and not at all otherwise.
     ``remaining`` None: one sequence, where they always do (a factor of 1 left out). The
@@ -877,7 +931,7 @@ def _banded_gram_q(q_entries, remaining, order):
     differ from 1 by rounding alone)."""
     k = order
     m = q_entries.shape[1]
-    bands = np.empty((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
+    bands = empty((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
     for j0 in range(0, m, BLOCK):  # in cache; element by element, so no bit changes
         j1 = min(j0 + BLOCK, m)
         block = np.zeros((k // 2 + 1, j1 - j0))
@@ -947,9 +1001,16 @@ class Bases:
         fine, n_fine = np.concatenate(knots), lengths
         self._knots = [fine]
         self._levels = []
+        # Room for every operator of every level in one block (_Arena), reserved up front.
+        room, n = 0, lengths
+        for _ in range(levels):
+            coarser = order + (n - order) // 2
+            room += _Arena.size(order, int(n.sum()), int(coarser.sum()))
+            n = coarser
+        arena = _Arena(room)
         for _ in range(levels):
             coarse, n_coarse = _coarsen_packed(fine, n_fine, order)
-            self._levels.append(_Level(coarse, fine, n_fine, n_coarse, order))
+            self._levels.append(_Level(coarse, fine, n_fine, n_coarse, order, arena))
             self._knots.append(coarse)
             self.detail_lengths = n_fine - n_coarse
             fine, n_fine = coarse, n_coarse
@@ -1183,7 +1244,7 @@ def _as_basis(knots, order, levels):
                 _recent = None
 
         reference = weakref.ref(knots, forget)
-        _recent = (reference, built.knots[0].copy(), order, built)
+        _recent = (reference, built.knots[0], order, built)  # the basis's own copy of the knots
     return built
 
 
