@@ -172,12 +172,21 @@ def _starts(lengths):
     return np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
 
 
-def _coarsen_packed(fine, n_fine, order):
+def _coarsen_packed(fine, n_fine, order, empty=np.empty):
     """:func:`coarsen` of several knot vectors packed end to end (vector ``s`` holds
-    ``n_fine[s] + order`` knots). Returns the packed coarse knots and the coarse lengths."""
+    ``n_fine[s] + order`` knots). Returns the packed coarse knots (in an array from ``empty``)
+    and the coarse lengths."""
+    n_coarse = order + (n_fine - order) // 2
+    out = empty(int(n_coarse.sum()) + order * len(n_fine))
+    if len(n_fine) == 1:  # one sequence: three copies into place, no pieces to join
+        m = int(n_coarse[0]) - order
+        out[:order] = fine[:order]
+        out[order:order + m] = fine[order + 1:len(fine) - order:2]
+        out[order + m:] = fine[len(fine) - order:]
+        return out, n_coarse
     pieces = np.split(fine, np.cumsum(n_fine + order)[:-1])
     coarse = [np.concatenate([k[:order], k[order:-order][1::2], k[-order:]]) for k in pieces]
-    return np.concatenate(coarse), order + (n_fine - order) // 2
+    return np.concatenate(coarse, out=out), n_coarse
 
 
 class _Arena:
@@ -216,11 +225,12 @@ class _Arena:
         return self._buffer[start:start + nbytes].view(dtype).reshape(shape, order=order)
 
     @staticmethod
-    def size(order, n_fine, n_coarse):
-        """Bytes a level's operators take: ``P`` (entries and first columns), ``Q`` and the
-        two factors (and for alignment a little more)."""
+    def size(order, n_fine, n_coarse, sequences=1):
+        """Bytes a level takes: its coarse knots, ``P`` (entries and first columns), ``Q`` and
+        the two factors (and for alignment a little more)."""
         n_detail = n_fine - n_coarse
         floats = order * n_fine + (order + 1) * n_detail + order * n_coarse + (order // 2 + 1) * n_detail
+        floats += n_coarse + order * sequences
         return 8 * (floats + n_fine) + 8 * _Arena.ALIGN
 
 
@@ -998,18 +1008,18 @@ class Bases:
         self.order = order
         self.levels = levels
         self.lengths = lengths
-        fine, n_fine = np.concatenate(knots), lengths
-        self._knots = [fine]
-        self._levels = []
-        # Room for every operator of every level in one block (_Arena), reserved up front.
-        room, n = 0, lengths
+        # Room for the knots and every operator of every level in one block (_Arena).
+        room, n = 8 * (int(lengths.sum()) + order * len(lengths)) + 8 * _Arena.ALIGN, lengths
         for _ in range(levels):
             coarser = order + (n - order) // 2
-            room += _Arena.size(order, int(n.sum()), int(coarser.sum()))
+            room += _Arena.size(order, int(n.sum()), int(coarser.sum()), len(n))
             n = coarser
         arena = _Arena(room)
+        fine, n_fine = np.concatenate(knots, out=arena.empty(int(lengths.sum()) + order * len(lengths))), lengths
+        self._knots = [fine]
+        self._levels = []
         for _ in range(levels):
-            coarse, n_coarse = _coarsen_packed(fine, n_fine, order)
+            coarse, n_coarse = _coarsen_packed(fine, n_fine, order, arena.empty)
             self._levels.append(_Level(coarse, fine, n_fine, n_coarse, order, arena))
             self._knots.append(coarse)
             self.detail_lengths = n_fine - n_coarse
