@@ -383,15 +383,8 @@ class _Level:
     def p_transpose_times(self, fine):
         # Coarse column p_first + c collects entry c of each row: a weighted histogram.
         out = np.zeros(self.n_coarse)
-        entries, first = self.p_entries, self.p_first
-        for j0, j1, c, r0, r1, nonzero in self.column_terms:
-            if nonzero is not None:
-                terms = _two_rows(r0, r1, nonzero, [c], lambda rows: entries[c, rows] * fine[rows])
-                if terms is not None:
-                    out[j0:j1] += terms
-            else:
-                out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
-                                          minlength=j1 - j0)
+        for term in self.column_terms:
+            _transpose_term(self.p_entries, self.p_first, term, fine, out)
         return out
 
     def _rows(self, a):
@@ -435,24 +428,40 @@ class _Level:
     def q_transpose_times(self, fine):
         out = np.zeros(self.n_detail)
         for j0 in range(0, self.n_detail, BLOCK):  # in cache; column by column, no bit changes
-            j1 = min(j0 + BLOCK, self.n_detail)
-            block = out[j0:j1]
-            for a in range(self.order + 1):
-                rows = slice(2 * j0 + a, 2 * j1 + a - 1, 2) if self.single else self.window[j0:j1] + a
-                block += self.q_entries[a, j0:j1] * fine[rows]
+            self._q_transpose_block(fine, j0, min(j0 + BLOCK, self.n_detail), out)
         return out
+
+    def _q_transpose_block(self, fine, j0, j1, out):
+        block = out[j0:j1]
+        for a in range(self.order + 1):
+            rows = slice(2 * j0 + a, 2 * j1 + a - 1, 2) if self.single else self.window[j0:j1] + a
+            block += self.q_entries[a, j0:j1] * fine[rows]
 
     def coarse(self, fine):
         """Coarse coefficients of the fine sequence: ``(P.T P) coarse = P.T fine``."""
-        return scipy.linalg.cho_solve_banded(
-            (self.p_cholesky, True), self.p_transpose_times(fine), check_finite=False, overwrite_b=True
-        )
+        factor = self.__dict__.get("p_cholesky")
+        if factor is None:
+            # P.T P built now, and P.T fine in the same pass over P (each block of its entries
+            # read once, while in cache); the same sums in the same order as apart.
+            gram, right = _banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse,
+                                         self.order, self._empty, fine)
+            factor = self.__dict__["p_cholesky"] = _cholesky(gram)  # what the cached property would hold
+        else:
+            right = self.p_transpose_times(fine)
+        return scipy.linalg.cho_solve_banded((factor, True), right, check_finite=False, overwrite_b=True)
 
     def detail(self, fine):
         """Detail coefficients of the fine sequence: ``(Q.T Q) detail = Q.T fine``."""
-        return scipy.linalg.cho_solve_banded(
-            (self.q_cholesky, True), self.q_transpose_times(fine), check_finite=False, overwrite_b=True
-        )
+        factor = self.__dict__.get("q_cholesky")
+        if factor is None:
+            # Q.T Q built now, and Q.T fine block by block in the same pass over Q (as coarse).
+            right = np.zeros(self.n_detail)
+            gram = _banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order,
+                                  self._empty, lambda j0, j1: self._q_transpose_block(fine, j0, j1, right))
+            factor = self.__dict__["q_cholesky"] = _cholesky(gram)
+        else:
+            right = self.q_transpose_times(fine)
+        return scipy.linalg.cho_solve_banded((factor, True), right, check_finite=False, overwrite_b=True)
 
     def synthesize(self, coarse, detail):
         if self.single:
@@ -845,9 +854,23 @@ def _eliminate_pivoting(system, zero, order, m, out):
     _normalise(_back_substitute(system, zero, k, m), out)
 
 
-def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order, empty=np.empty):
-    """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
+def _transpose_term(entries, first, term, fine, out):
+    """Add one column term (:func:`_column_terms`) of ``P.T fine`` to ``out``."""
+    j0, j1, c, r0, r1, nonzero = term
+    if nonzero is not None:
+        terms = _two_rows(r0, r1, nonzero, [c], lambda rows: entries[c, rows] * fine[rows])
+        if terms is not None:
+            out[j0:j1] += terms
+    else:
+        out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
+                                  minlength=j1 - j0)
+
+
+def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order, empty=np.empty, fine=None):
+    """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time.
+    With ``fine``, returns ``(bands, P.T fine)``, the products computed in the same pass."""
     k = order
+    right = None if fine is None else np.zeros(n_coarse)
     # Fortran order, as LAPACK takes it (no copy); each block of columns is summed in a
     # contiguous block (in cache) and then copied in.
     bands = empty((n_coarse, k)).T
@@ -868,9 +891,11 @@ def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order, empty=np.e
                     p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
                     minlength=j1 - j0,
                 )
+        if right is not None:
+            _transpose_term(p_entries, p_first, (j0, j1, c, r0, r1, nonzero), fine, right)
     if block is not None:
         bands[:, start:start + block.shape[1]] = block
-    return bands
+    return bands if right is None else (bands, right)
 
 
 def _column_terms(p_entries, p_first, n_coarse, order, runs):
@@ -933,12 +958,13 @@ def _column_blocks(p_first, n_coarse, order):
         yield int(edges[b]), int(edges[b + 1]), [(bounds[c][b], bounds[c][b + 1]) for c in range(order)]
 
 
-def _banded_gram_q(q_entries, remaining, order, empty=np.empty):
+def _banded_gram_q(q_entries, remaining, order, empty=np.empty, each_block=None):
     """Lower banded form of Q.T Q: columns j and j + d overlap on order + 1 - 2d fine rows when
     they belong to the same packed sequence (``remaining[j] >= d``), and not at all otherwise.
     ``remaining`` None: one sequence, where they always do (a factor of 1 left out). The
     diagonal is 1: the columns are normalised to unit length (the sum of their squares would
-    differ from 1 by rounding alone)."""
+    differ from 1 by rounding alone). ``each_block(j0, j1)``, if given, is called after each block
+    of columns (while they are in cache)."""
     k = order
     m = q_entries.shape[1]
     bands = empty((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
@@ -957,6 +983,8 @@ def _banded_gram_q(q_entries, remaining, order, empty=np.empty):
                     term *= same
                 block[d, :stop - j0] += term
         bands[:, j0:j1] = block
+        if each_block is not None:
+            each_block(j0, j1)
     return bands
 
 
