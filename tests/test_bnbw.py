@@ -225,6 +225,101 @@ def arrays_of(nested):
     return [array for item in nested for array in arrays_of(item)]
 
 
+def _root(array):
+    while array.base is not None:
+        array = array.base
+    return array
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_operators_in_one_block_equal_those_allocated_apart(order, monkeypatch):
+    """A basis takes its knots and operators from one block (``_Arena``): they are views of it,
+    and allocating every array on its own (as with no room left) changes no bit."""
+    rng = np.random.default_rng(30 + order)
+    parts = [np.sort(rng.lognormal(size=n)) for n in (bnbw.min_length(order, 3), 700, 2500)]
+    parts.append(np.sort(rng.integers(0, 40, 400).astype(float)))  # ties
+    for knots in ([bnbw.hartley_judd(p, order) for p in parts], [bnbw.hartley_judd(parts[2], order)]):
+        values = np.concatenate(parts) if len(knots) > 1 else parts[2]
+        b = bnbw.Bases(knots, order, 3)
+        b.analyze(values)
+        block = _root(b._knots[0])
+        arrays = [k for k in b._knots] + [a for s in b._levels
+                                          for a in (s.p_entries, s.p_first, s.q_entries, s.p_cholesky, s.q_cholesky)]
+        assert all(_root(a) is block for a in arrays)
+        in_block = every_result(knots, values, order)
+        with monkeypatch.context() as patch:
+            patch.setattr(bnbw._Arena, "empty", lambda self, shape, dtype=float, order="C":
+                          np.empty(shape, dtype=dtype, order=order))
+            apart = every_result(knots, values, order)
+        for got, want in zip(arrays_of(in_block), arrays_of(apart)):
+            np.testing.assert_array_equal(got, want)
+
+
+def test_arena_hands_out_aligned_views_and_falls_back_when_full():
+    arena = bnbw._Arena(1000)
+    a = arena.empty(3)
+    b = arena.empty((2, 5)).T  # Fortran order, as the factors take it
+    c = arena.empty(4, dtype=np.int64)
+    assert all(_root(x) is arena._buffer for x in (a, b, c))
+    assert all(x.ctypes.data % bnbw._Arena.ALIGN == 0 for x in (a, b, c))
+    assert not np.shares_memory(a, b) and not np.shares_memory(b, c)
+    assert b.flags.f_contiguous and b.shape == (5, 2)
+    big = arena.empty(1000)  # no room left: an array of its own
+    assert big.shape == (1000,) and _root(big) is not arena._buffer
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_factors_built_with_the_right_hand_sides_equal_those_built_apart(order, monkeypatch):
+    """The first analysis builds P.T P with P.T x and Q.T Q with Q.T x in one pass each; a
+    basis whose factors were built beforehand computes the right-hand sides on their own. Both
+    give the same factors and coefficients, bit for bit, for one and for packed sequences."""
+    rng = np.random.default_rng(40 + order)
+    parts = [np.sort(rng.lognormal(size=n)) for n in (bnbw.min_length(order, 3), 900, 3000)]
+    for block in (16384, 64):
+        monkeypatch.setattr(bnbw, "BLOCK", block)
+        for knots, values in (([bnbw.hartley_judd(parts[2], order)], parts[2]),
+                              ([bnbw.hartley_judd(p, order) for p in parts], np.concatenate(parts))):
+            fused = bnbw.Bases(knots, order, 3)
+            got = fused.analyze(values)
+            apart = bnbw.Bases(knots, order, 3)
+            for s in apart._levels:
+                s.p_cholesky, s.q_cholesky
+            want = apart.analyze(values)
+            for x, y in zip(got + [f for s in fused._levels for f in (s.p_cholesky, s.q_cholesky)],
+                            want + [f for s in apart._levels for f in (s.p_cholesky, s.q_cholesky)]):
+                np.testing.assert_array_equal(x, y)
+            for x, y in zip(fused.analyze(values), want):  # and again, with the factors built
+                np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_packed_coarsening_equals_coarsen(order):
+    rng = np.random.default_rng(50 + order)
+    knots = [bnbw.hartley_judd(np.sort(rng.random(n)), order) for n in (order + 1, order + 2, 57, 400)]
+    for group in ([knots[2]], knots):
+        lengths = np.array([len(k) - order for k in group])
+        coarse, n_coarse = bnbw._coarsen_packed(np.concatenate(group), lengths, order)
+        want = [bnbw.coarsen(k, order) for k in group]
+        np.testing.assert_array_equal(coarse, np.concatenate(want))
+        np.testing.assert_array_equal(n_coarse, [len(w) - order for w in want])
+
+
+def test_hartley_judd_equals_the_plain_formula():
+    """The knots' running sums are kept in the knots' own array; the plain formula (with its
+    copies) gives the same bits."""
+    rng = np.random.default_rng(8)
+    for order in (2, 4, 7):
+        for values in (np.sort(rng.lognormal(size=5000)), np.full(40, 3.0), np.sort(rng.integers(0, 5, 300)) * 1.0,
+                       np.sort(rng.random(order))):
+            n = len(values)
+            span = values[-1] - values[0]
+            rise = np.diff(values) / span if span > 0 else np.zeros(n - 1)
+            cumulative = np.concatenate([[0.0], np.cumsum(np.hypot(1.0 / max(n - 1, 1), rise))])
+            positions = np.cumsum(cumulative[order - 1:] - cumulative[:n - order + 1])
+            want = np.concatenate([np.zeros(order), positions[:-1] / positions[-1], np.ones(order)])
+            np.testing.assert_array_equal(bnbw.hartley_judd(values, order), want)
+
+
 def test_analyze_then_synthesize_build_the_operators_once_and_notice_changed_knots():
     values = np.sort(np.random.default_rng(6).random(300))
     knots = bnbw.hartley_judd(values)
