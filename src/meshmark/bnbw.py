@@ -114,10 +114,11 @@ def hartley_judd(values, order=4):
     n = len(values)
     if n < order:
         raise ValueError(f"a spline of order {order} needs at least {order} values, got {n}")
-    if not np.all(np.isfinite(values)):
-        raise ValueError("values must be finite (no NaN or Inf)")
     steps = np.diff(values)
-    if np.any(steps < 0):
+    # Ascending steps (none NaN) between finite ends: every value finite, in one pass fewer.
+    if not (np.isfinite(values[0]) and np.isfinite(values[-1]) and np.all(steps >= 0)):
+        if not np.all(np.isfinite(values)):
+            raise ValueError("values must be finite (no NaN or Inf)")
         raise ValueError("values must be ascending (sort them first)")
     span = values[-1] - values[0]
     rise = np.divide(steps, span, out=steps) if span > 0 else np.zeros(n - 1)
@@ -211,6 +212,7 @@ class _Arena:
 
     def __init__(self, nbytes):
         self._buffer = np.empty(max(int(nbytes), 0), dtype=np.uint8)
+        self._address = self._buffer.ctypes.data
         self._used = 0
 
     def empty(self, shape, dtype=float, order="C"):
@@ -218,7 +220,8 @@ class _Arena:
         dtype = np.dtype(dtype)
         shape = (shape,) if isinstance(shape, (int, np.integer)) else tuple(shape)
         nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-        start = -(-self._used // self.ALIGN) * self.ALIGN
+        address = self._address + self._used
+        start = self._used + (-address) % self.ALIGN  # aligned in memory, not only in the block
         if start + nbytes > self._buffer.size:
             return np.empty(shape, dtype=dtype, order=order)
         self._used = start + nbytes
@@ -798,30 +801,52 @@ def _eliminate(system, zero, order, m, out):
 
 
 def _back_substitute(system, zero, order, m):
-    """The null vector of the eliminated (upper triangular) systems, last entry 1."""
+    """The null vector of the eliminated (upper triangular) systems, last entry 1, as
+    ``(values, signs)``: entry ``a`` is ``signs[a] * values[a]``.
+
+    Entry ``c`` is ``-total / pivot`` with ``total`` the sum of its row's terms in column
+    order. The signs leave out the negations, bit for bit: a sum whose first term is negative
+    is summed negated (``-(x + y)`` is ``-x + -y`` and ``x + -y`` is ``x - y``), and ``-t / p``
+    is kept as ``t / p`` with sign -1."""
     k = order
-    null = [None] * (k + 1)
-    null[k] = 1.0  # a scalar: x * 1 is x, the products left out
+    value, sign = [None] * (k + 1), [1] * (k + 1)
+    value[k] = 1.0  # a scalar: x * 1 is x, the products left out
     for c in range(k - 1, -1, -1):
-        total = None
+        total, negated = None, False  # the sum of the terms, or of their negatives
         for a in range(c + 1, k + 1):
             if not zero[c][a]:
-                term = system[c][a] if a == k else system[c][a] * null[a]
-                total = term if total is None else total + term
-        null[c] = np.zeros(m) if total is None else -total / system[c][c]
-    return null
+                product = system[c][a] if a == k else system[c][a] * value[a]  # the term is sign[a] * product
+                if total is None:
+                    total, negated = product, sign[a] < 0
+                elif (sign[a] > 0) != negated:
+                    total = total + product
+                else:
+                    total = total - product
+        if total is None:
+            value[c] = np.zeros(m)
+        else:
+            value[c] = total / system[c][c]
+            sign[c] = 1 if negated else -1
+    return value, sign
 
 
 def _normalise(null, out):
-    """``null`` scaled to unit length into ``out``; returns the norms. Row by row, so that a
-    window's norm does not depend on how many windows are batched (einsum sums a single column
-    in another order)."""
-    squares = null[0] * null[0]
-    for a in range(1, len(null)):
-        squares = squares + null[a] * null[a]
+    """``null`` (``(values, signs)`` of :func:`_back_substitute`) scaled to unit length into
+    ``out``; returns the norms. Row by row, so that a window's norm does not depend on how many
+    windows are batched (einsum sums a single column in another order). ``-v / r`` is written
+    ``v / -r`` (bit for bit)."""
+    values, signs = null
+    squares = values[0] * values[0]
+    for a in range(1, len(values)):
+        squares = squares + values[a] * values[a]
     root = np.sqrt(squares)
-    for a in range(len(null)):
-        np.divide(null[a], root, out=out[a])
+    negative = None
+    for a in range(len(values)):
+        if signs[a] > 0:
+            np.divide(values[a], root, out=out[a])
+        else:
+            negative = -root if negative is None else negative
+            np.divide(values[a], negative, out=out[a])
     return root
 
 
