@@ -791,8 +791,9 @@ def _eliminate(system, zero, order, m, out):
                         system[r][a] = system[r][a] - factor * system[c][a]
                         zero[r][a] = False
         root = _normalise(_back_substitute(system, zero, k, m), out)
-    bad = np.flatnonzero(~np.isfinite(root))  # a zero pivot leaves an infinite or NaN norm
-    if bad.size:
+    finite = np.isfinite(root)  # a zero pivot leaves an infinite or NaN norm
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
         system, zero = original
         redo = np.empty((k + 1, bad.size))
         _eliminate_pivoting([[entry[bad] for entry in row] for row in system], [row[:] for row in zero],
@@ -838,8 +839,8 @@ def _normalise(null, out):
     values, signs = null
     squares = values[0] * values[0]
     for a in range(1, len(values)):
-        squares = squares + values[a] * values[a]
-    root = np.sqrt(squares)
+        squares += values[a] * values[a]
+    root = np.sqrt(squares, out=squares)
     negative = None
     for a in range(len(values)):
         if signs[a] > 0:
