@@ -613,8 +613,9 @@ def _oslo(nearby, spans, x, degree, known=None):
             elif w == 1.0:
                 share = a
             else:
-                weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
-                share = weight if isinstance(a, float) and a == 1.0 else a * weight
+                weight = x[r] - nearby[rho + degree - 1]  # a new array: the rest in its place
+                np.divide(weight, spans[r][position], out=weight)
+                share = weight if isinstance(a, float) and a == 1.0 else np.multiply(weight, a, out=weight)
             grown[position] = _less(a if position == 0 else _plus(grown[position], a), share)
             grown[position + 1] = share
         alpha = grown
@@ -958,7 +959,9 @@ def _two_rows(r0, r1, nonzero, entries, product):
     terms = [product(slice(r0 + e, r1, 2)) for e in range(2) if all(nonzero[e][c] for c in entries)]
     if not terms:
         return None
-    return terms[0] + terms[1] if len(terms) == 2 else terms[0]
+    if len(terms) == 2:
+        terms[0] += terms[1]  # a product of its own: summed in its place
+    return terms[0]
 
 
 def _in_pairs(p_first, r0, r1, first_column, columns):
