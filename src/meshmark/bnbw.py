@@ -193,7 +193,8 @@ def _coarsen_packed(fine, n_fine, order, empty=np.empty):
 class _Arena:
     """One allocation for the operators of a basis, handed out as arrays on request.
 
-    The operators of a long sequence are some 200 bytes per value, first written when built,
+    The operators of a long sequence are some 170 bytes per value (order 4, three levels), first
+    written when built,
     and memory fresh from the system costs more to touch the first time than to compute in
     (the kernel maps and zeroes every page). One large block holds them all: the kernel backs it
     with 2 MB pages where it can (transparent huge pages; numpy asks for them on large arrays),
