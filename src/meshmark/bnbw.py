@@ -194,9 +194,8 @@ class _Arena:
     """One allocation for the operators of a basis, handed out as arrays on request.
 
     The operators of a long sequence are some 170 bytes per value (order 4, three levels), first
-    written when built,
-    and memory fresh from the system costs more to touch the first time than to compute in
-    (the kernel maps and zeroes every page). One large block holds them all: the kernel backs it
+    written when built, and memory fresh from the system costs more to touch the first time
+    than to compute in (the kernel maps and zeroes every page). One large block holds them all: the kernel backs it
     with 2 MB pages where it can (transparent huge pages; numpy asks for them on large arrays),
     some 4 x cheaper per byte than the 4 kB pages of smaller blocks (10^6 values, by hand:
     0.23 ns per byte for a fresh 32 MB array against 0.6-0.7 for fresh 4 MB ones). Room
