@@ -268,6 +268,17 @@ def test_arena_hands_out_aligned_views_and_falls_back_when_full():
     assert big.shape == (1000,) and _root(big) is not arena._buffer
 
 
+def test_arena_requests_from_threads_get_rooms_of_their_own():
+    from concurrent.futures import ThreadPoolExecutor
+
+    arena = bnbw._Arena(8 * 100 * 400 + 64 * 400)
+    with ThreadPoolExecutor(4) as pool:
+        views = list(pool.map(lambda _: arena.empty(100), range(400)))
+    assert all(_root(v) is arena._buffer for v in views)
+    starts = sorted(v.ctypes.data for v in views)
+    assert all(b - a >= 800 for a, b in zip(starts, starts[1:]))  # no two overlap
+
+
 @pytest.mark.parametrize("order", ORDERS)
 def test_factors_built_with_the_right_hand_sides_equal_those_built_apart(order, monkeypatch):
     """The first analysis builds P.T P with P.T x and Q.T Q with Q.T x in one pass each; a

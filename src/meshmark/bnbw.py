@@ -39,6 +39,7 @@ True
 from __future__ import annotations
 
 import bisect
+import threading
 import weakref
 from functools import cached_property
 
@@ -214,17 +215,21 @@ class _Arena:
         self._buffer = np.empty(max(int(nbytes), 0), dtype=np.uint8)
         self._address = self._buffer.ctypes.data
         self._used = 0
+        # Two threads may build operators of one basis at once (a layout made on a second
+        # core): each request gets its own room.
+        self._lock = threading.Lock()
 
     def empty(self, shape, dtype=float, order="C"):
         """An uninitialised array from the arena (``np.empty``'s arguments)."""
         dtype = np.dtype(dtype)
         shape = (shape,) if isinstance(shape, (int, np.integer)) else tuple(shape)
         nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-        address = self._address + self._used
-        start = self._used + (-address) % self.ALIGN  # aligned in memory, not only in the block
-        if start + nbytes > self._buffer.size:
-            return np.empty(shape, dtype=dtype, order=order)
-        self._used = start + nbytes
+        with self._lock:
+            address = self._address + self._used
+            start = self._used + (-address) % self.ALIGN  # aligned in memory, not only in the block
+            if start + nbytes > self._buffer.size:
+                return np.empty(shape, dtype=dtype, order=order)
+            self._used = start + nbytes
         return self._buffer[start:start + nbytes].view(dtype).reshape(shape, order=order)
 
     @staticmethod
