@@ -39,6 +39,7 @@ True
 from __future__ import annotations
 
 import bisect
+import threading
 import weakref
 from functools import cached_property
 
@@ -114,21 +115,23 @@ def hartley_judd(values, order=4):
     n = len(values)
     if n < order:
         raise ValueError(f"a spline of order {order} needs at least {order} values, got {n}")
-    if not np.all(np.isfinite(values)):
-        raise ValueError("values must be finite (no NaN or Inf)")
     steps = np.diff(values)
-    if np.any(steps < 0):
+    # Ascending steps (none NaN) between finite ends: every value finite, in one pass fewer.
+    if not (np.isfinite(values[0]) and np.isfinite(values[-1]) and np.all(steps >= 0)):
+        if not np.all(np.isfinite(values)):
+            raise ValueError("values must be finite (no NaN or Inf)")
         raise ValueError("values must be ascending (sort them first)")
     span = values[-1] - values[0]
     rise = np.divide(steps, span, out=steps) if span > 0 else np.zeros(n - 1)
     chords = np.hypot(1.0 / max(n - 1, 1), rise, out=rise)
-    # Sums written in place of the arrays they are built from (no concatenated copies).
-    cumulative = np.empty(n)
+    # Sums written in place of the arrays they are built from (no concatenated copies, and
+    # the chords' running sums in the knots' own array: one fresh array fewer).
+    knots = np.empty(n + order)
+    cumulative = knots[:n]
     cumulative[0] = 0.0
     np.cumsum(chords, out=cumulative[1:])
     spans = np.subtract(cumulative[order - 1 :], cumulative[: n - order + 1], out=chords[: n - order + 1])
-    knots = np.empty(n + order)
-    positions = np.cumsum(spans, out=cumulative[: n - order + 1])
+    positions = np.cumsum(spans, out=spans)
     knots[:order] = 0.0
     np.divide(positions[:-1], positions[-1], out=knots[order:n])
     knots[n:] = 1.0
@@ -171,12 +174,72 @@ def _starts(lengths):
     return np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
 
 
-def _coarsen_packed(fine, n_fine, order):
+def _coarsen_packed(fine, n_fine, order, empty=np.empty):
     """:func:`coarsen` of several knot vectors packed end to end (vector ``s`` holds
-    ``n_fine[s] + order`` knots). Returns the packed coarse knots and the coarse lengths."""
+    ``n_fine[s] + order`` knots). Returns the packed coarse knots (in an array from ``empty``)
+    and the coarse lengths."""
+    n_coarse = order + (n_fine - order) // 2
+    out = empty(int(n_coarse.sum()) + order * len(n_fine))
+    if len(n_fine) == 1:  # one sequence: three copies into place, no pieces to join
+        m = int(n_coarse[0]) - order
+        out[:order] = fine[:order]
+        out[order:order + m] = fine[order + 1:len(fine) - order:2]
+        out[order + m:] = fine[len(fine) - order:]
+        return out, n_coarse
     pieces = np.split(fine, np.cumsum(n_fine + order)[:-1])
     coarse = [np.concatenate([k[:order], k[order:-order][1::2], k[-order:]]) for k in pieces]
-    return np.concatenate(coarse), order + (n_fine - order) // 2
+    return np.concatenate(coarse, out=out), n_coarse
+
+
+class _Arena:
+    """One allocation for the operators of a basis, handed out as arrays on request.
+
+    The operators of a long sequence are some 170 bytes per value (order 4, three levels), first
+    written when built, and memory fresh from the system costs more to touch the first time
+    than to compute in (the kernel maps and zeroes every page). One large block holds them all: the kernel backs it
+    with 2 MB pages where it can (transparent huge pages; numpy asks for them on large arrays),
+    some 4 x cheaper per byte than the 4 kB pages of smaller blocks (10^6 values, by hand:
+    0.23 ns per byte for a fresh 32 MB array against 0.6-0.7 for fresh 4 MB ones). Room
+    reserved for an operator never built is never touched, so it costs no memory. Requests
+    beyond the room left get arrays of their own.
+
+    Parameters
+    ----------
+    nbytes : int
+        Room to reserve.
+    """
+
+    ALIGN = 64  # every array on a cache line
+
+    def __init__(self, nbytes):
+        self._buffer = np.empty(max(int(nbytes), 0), dtype=np.uint8)
+        self._address = self._buffer.ctypes.data
+        self._used = 0
+        # Two threads may build operators of one basis at once (a layout made on a second
+        # core): each request gets its own room.
+        self._lock = threading.Lock()
+
+    def empty(self, shape, dtype=float, order="C"):
+        """An uninitialised array from the arena (``np.empty``'s arguments)."""
+        dtype = np.dtype(dtype)
+        shape = (shape,) if isinstance(shape, (int, np.integer)) else tuple(shape)
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        with self._lock:
+            address = self._address + self._used
+            start = self._used + (-address) % self.ALIGN  # aligned in memory, not only in the block
+            if start + nbytes > self._buffer.size:
+                return np.empty(shape, dtype=dtype, order=order)
+            self._used = start + nbytes
+        return self._buffer[start:start + nbytes].view(dtype).reshape(shape, order=order)
+
+    @staticmethod
+    def size(order, n_fine, n_coarse, sequences=1):
+        """Bytes a level takes: its coarse knots, ``P`` (entries and first columns), ``Q`` and
+        the two factors (and for alignment a little more)."""
+        n_detail = n_fine - n_coarse
+        floats = order * n_fine + (order + 1) * n_detail + order * n_coarse + (order // 2 + 1) * n_detail
+        floats += n_coarse + order * sequences
+        return 8 * (floats + n_fine) + 8 * _Arena.ALIGN
 
 
 class _Level:
@@ -195,13 +258,17 @@ class _Level:
     n_fine, n_coarse : ndarray of int
         Number of values of each sequence on the fine and on the coarse knots.
     order : int
+    arena : _Arena, optional
+        Where the operators' arrays are allocated (by default each on its own).
     """
 
-    def __init__(self, coarse, fine, n_fine, n_coarse, order):
+    def __init__(self, coarse, fine, n_fine, n_coarse, order, arena=None):
         self.order = order
         self.n_fine = int(n_fine.sum())
         self.n_coarse = int(n_coarse.sum())
-        self.p_entries, self.p_first, self.p_runs = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order)
+        self._empty = np.empty if arena is None else arena.empty
+        self.p_entries, self.p_first, self.p_runs = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order,
+                                                                         self._empty)
         n_detail = n_fine - n_coarse
         self._sizes = (n_fine, n_detail)
         self.single = len(n_fine) == 1  # windows 0, 2, 4, ...: strided slices, no index arrays
@@ -241,15 +308,20 @@ class _Level:
 
     @cached_property
     def q_entries(self):
-        return _detail_columns(self.p_entries, self.p_first, self.window, self.typical, self.order, self.p_runs)
+        # One sequence's windows as a range (len, slices and items are all that is read).
+        window = range(0, 2 * self.n_detail, 2) if self.single else self.window
+        return _detail_columns(self.p_entries, self.p_first, window, self.typical, self.order, self.p_runs,
+                               self._empty)
 
     @cached_property
     def p_cholesky(self):
-        return _cholesky(_banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order))
+        return _cholesky(_banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order,
+                                        self._empty))
 
     @cached_property
     def q_cholesky(self):
-        return _cholesky(_banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order))
+        return _cholesky(_banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order,
+                                        self._empty))
 
     def p_matrix(self):
         k = self.order
@@ -318,16 +390,9 @@ class _Level:
 
     def p_transpose_times(self, fine):
         # Coarse column p_first + c collects entry c of each row: a weighted histogram.
-        out = np.zeros(self.n_coarse)
-        entries, first = self.p_entries, self.p_first
-        for j0, j1, c, r0, r1, nonzero in self.column_terms:
-            if nonzero is not None:
-                terms = _two_rows(r0, r1, nonzero, [c], lambda rows: entries[c, rows] * fine[rows])
-                if terms is not None:
-                    out[j0:j1] += terms
-            else:
-                out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
-                                          minlength=j1 - j0)
+        out = _zeros(self.n_coarse)
+        for term in self.column_terms:
+            _transpose_term(self.p_entries, self.p_first, term, fine, out)
         return out
 
     def _rows(self, a):
@@ -339,7 +404,7 @@ class _Level:
     def q_times(self, detail):
         if self.single:
             return self._q_times_single(detail)
-        out = np.zeros(self.n_fine)
+        out = _zeros(self.n_fine)
         for a in range(self.order + 1):
             out[self._rows(a)] += self.q_entries[a] * detail
         return out
@@ -369,26 +434,42 @@ class _Level:
         return out
 
     def q_transpose_times(self, fine):
-        out = np.zeros(self.n_detail)
+        out = _zeros(self.n_detail)
         for j0 in range(0, self.n_detail, BLOCK):  # in cache; column by column, no bit changes
-            j1 = min(j0 + BLOCK, self.n_detail)
-            block = out[j0:j1]
-            for a in range(self.order + 1):
-                rows = slice(2 * j0 + a, 2 * j1 + a - 1, 2) if self.single else self.window[j0:j1] + a
-                block += self.q_entries[a, j0:j1] * fine[rows]
+            self._q_transpose_block(fine, j0, min(j0 + BLOCK, self.n_detail), out)
         return out
+
+    def _q_transpose_block(self, fine, j0, j1, out):
+        block = out[j0:j1]
+        for a in range(self.order + 1):
+            rows = slice(2 * j0 + a, 2 * j1 + a - 1, 2) if self.single else self.window[j0:j1] + a
+            block += self.q_entries[a, j0:j1] * fine[rows]
 
     def coarse(self, fine):
         """Coarse coefficients of the fine sequence: ``(P.T P) coarse = P.T fine``."""
-        return scipy.linalg.cho_solve_banded(
-            (self.p_cholesky, True), self.p_transpose_times(fine), check_finite=False, overwrite_b=True
-        )
+        factor = self.__dict__.get("p_cholesky")
+        if factor is None:
+            # P.T P built now, and P.T fine in the same pass over P (each block of its entries
+            # read once, while in cache); the same sums in the same order as apart.
+            gram, right = _banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse,
+                                         self.order, self._empty, fine)
+            factor = self.__dict__["p_cholesky"] = _cholesky(gram)  # what the cached property would hold
+        else:
+            right = self.p_transpose_times(fine)
+        return scipy.linalg.cho_solve_banded((factor, True), right, check_finite=False, overwrite_b=True)
 
     def detail(self, fine):
         """Detail coefficients of the fine sequence: ``(Q.T Q) detail = Q.T fine``."""
-        return scipy.linalg.cho_solve_banded(
-            (self.q_cholesky, True), self.q_transpose_times(fine), check_finite=False, overwrite_b=True
-        )
+        factor = self.__dict__.get("q_cholesky")
+        if factor is None:
+            # Q.T Q built now, and Q.T fine block by block in the same pass over Q (as coarse).
+            right = _zeros(self.n_detail)
+            gram = _banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order,
+                                  self._empty, lambda j0, j1: self._q_transpose_block(fine, j0, j1, right))
+            factor = self.__dict__["q_cholesky"] = _cholesky(gram)
+        else:
+            right = self.q_transpose_times(fine)
+        return scipy.linalg.cho_solve_banded((factor, True), right, check_finite=False, overwrite_b=True)
 
     def synthesize(self, coarse, detail):
         if self.single:
@@ -396,6 +477,15 @@ class _Level:
             # fine length, whose fresh pages cost more than the sums (some 2 us per 4 kB page).
             return self._q_times_single(detail, out=self.p_times(coarse))
         return self.p_times(coarse) + self.q_times(detail)
+
+
+def _zeros(shape):
+    """``np.zeros`` for arrays written in full: filled, not calloc'd. Large callocs get memory
+    fresh from the system, whose first touch costs more than the fill (the transform of 10^6
+    values took some 900 fewer page faults this way); the values are the same."""
+    out = np.empty(shape)
+    out.fill(0.0)
+    return out
 
 
 def _cholesky(gram):
@@ -410,7 +500,7 @@ def _cholesky(gram):
     return factor
 
 
-def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
+def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order, empty=np.empty):
     """Non-zeros of each row of the knot-insertion matrix P, by the Oslo algorithm.
 
     Row ``i`` holds the discrete B-splines of the coarse knots at the fine knots
@@ -430,8 +520,8 @@ def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order):
     fine_starts, coarse_starts = _starts(n_fine), _starts(n_coarse)
     # Sequence s's knots follow the order + n knots of each sequence before it.
     coarse_base = coarse_starts + order * np.arange(len(n_coarse))
-    entries = np.empty((order, n))
-    first = np.empty(n, dtype=np.int64)
+    entries = empty((order, n))
+    first = empty(n, dtype=np.int64)
     # Away from its ends, a sequence's rows come in pairs (local rows order - 1 + 2s and
     # order + 2s) on the same coarse interval mu = degree + s: the pairs' coarse knots are
     # contiguous slices (no gathers) and their spans serve both rows. Sequences of at least
@@ -537,8 +627,9 @@ def _oslo(nearby, spans, x, degree, known=None):
             elif w == 1.0:
                 share = a
             else:
-                weight = (x[r] - nearby[rho + degree - 1]) / spans[r][position]
-                share = weight if isinstance(a, float) and a == 1.0 else a * weight
+                weight = x[r] - nearby[rho + degree - 1]  # a new array: the rest in its place
+                np.divide(weight, spans[r][position], out=weight)
+                share = weight if isinstance(a, float) and a == 1.0 else np.multiply(weight, a, out=weight)
             grown[position] = _less(a if position == 0 else _plus(grown[position], a), share)
             grown[position + 1] = share
         alpha = grown
@@ -589,7 +680,7 @@ def _known_weights(x, nearby, fine_knot, p0, order, t0, t1):
     return known
 
 
-def _detail_columns(p_entries, p_first, window, typical_window, order, runs=()):
+def _detail_columns(p_entries, p_first, window, typical_window, order, runs=(), empty=np.empty):
     """Columns of Q: for each window of ``order + 1`` fine rows starting at ``window[j]``, the
     unit null vector of that window of ``P.T`` (``order`` coarse columns by ``order + 1`` rows),
     oriented with a positive last entry. Returns ``(order + 1, n_detail)``, computed ``BLOCK``
@@ -602,7 +693,7 @@ def _detail_columns(p_entries, p_first, window, typical_window, order, runs=()):
     t = window[typical_window]
     t_start = p_first[t] + int(np.argmax(p_entries[:, t] != 0))
     typical = np.array([p_first[t + a] for a in range(k + 1)]) - t_start
-    out = np.empty((k + 1, m))
+    out = empty((k + 1, m))
     for j0 in range(0, m, BLOCK):
         j1 = min(j0 + BLOCK, m)
         _null_vectors(p_entries, p_first, window[j0:j1], typical, k, out[:, j0:j1], runs)
@@ -715,8 +806,9 @@ def _eliminate(system, zero, order, m, out):
                         system[r][a] = system[r][a] - factor * system[c][a]
                         zero[r][a] = False
         root = _normalise(_back_substitute(system, zero, k, m), out)
-    bad = np.flatnonzero(~np.isfinite(root))  # a zero pivot leaves an infinite or NaN norm
-    if bad.size:
+    finite = np.isfinite(root)  # a zero pivot leaves an infinite or NaN norm
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
         system, zero = original
         redo = np.empty((k + 1, bad.size))
         _eliminate_pivoting([[entry[bad] for entry in row] for row in system], [row[:] for row in zero],
@@ -725,30 +817,52 @@ def _eliminate(system, zero, order, m, out):
 
 
 def _back_substitute(system, zero, order, m):
-    """The null vector of the eliminated (upper triangular) systems, last entry 1."""
+    """The null vector of the eliminated (upper triangular) systems, last entry 1, as
+    ``(values, signs)``: entry ``a`` is ``signs[a] * values[a]``.
+
+    Entry ``c`` is ``-total / pivot`` with ``total`` the sum of its row's terms in column
+    order. The signs leave out the negations, bit for bit: a sum whose first term is negative
+    is summed negated (``-(x + y)`` is ``-x + -y`` and ``x + -y`` is ``x - y``), and ``-t / p``
+    is kept as ``t / p`` with sign -1."""
     k = order
-    null = [None] * (k + 1)
-    null[k] = 1.0  # a scalar: x * 1 is x, the products left out
+    value, sign = [None] * (k + 1), [1] * (k + 1)
+    value[k] = 1.0  # a scalar: x * 1 is x, the products left out
     for c in range(k - 1, -1, -1):
-        total = None
+        total, negated = None, False  # the sum of the terms, or of their negatives
         for a in range(c + 1, k + 1):
             if not zero[c][a]:
-                term = system[c][a] if a == k else system[c][a] * null[a]
-                total = term if total is None else total + term
-        null[c] = np.zeros(m) if total is None else -total / system[c][c]
-    return null
+                product = system[c][a] if a == k else system[c][a] * value[a]  # the term is sign[a] * product
+                if total is None:
+                    total, negated = product, sign[a] < 0
+                elif (sign[a] > 0) != negated:
+                    total = total + product
+                else:
+                    total = total - product
+        if total is None:
+            value[c] = np.zeros(m)
+        else:
+            value[c] = total / system[c][c]
+            sign[c] = 1 if negated else -1
+    return value, sign
 
 
 def _normalise(null, out):
-    """``null`` scaled to unit length into ``out``; returns the norms. Row by row, so that a
-    window's norm does not depend on how many windows are batched (einsum sums a single column
-    in another order)."""
-    squares = null[0] * null[0]
-    for a in range(1, len(null)):
-        squares = squares + null[a] * null[a]
-    root = np.sqrt(squares)
-    for a in range(len(null)):
-        np.divide(null[a], root, out=out[a])
+    """``null`` (``(values, signs)`` of :func:`_back_substitute`) scaled to unit length into
+    ``out``; returns the norms. Row by row, so that a window's norm does not depend on how many
+    windows are batched (einsum sums a single column in another order). ``-v / r`` is written
+    ``v / -r`` (bit for bit)."""
+    values, signs = null
+    squares = values[0] * values[0]
+    for a in range(1, len(values)):
+        squares += values[a] * values[a]
+    root = np.sqrt(squares, out=squares)
+    negative = None
+    for a in range(len(values)):
+        if signs[a] > 0:
+            np.divide(values[a], root, out=out[a])
+        else:
+            negative = -root if negative is None else negative
+            np.divide(values[a], negative, out=out[a])
     return root
 
 
@@ -781,18 +895,32 @@ def _eliminate_pivoting(system, zero, order, m, out):
     _normalise(_back_substitute(system, zero, k, m), out)
 
 
-def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
-    """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time."""
+def _transpose_term(entries, first, term, fine, out):
+    """Add one column term (:func:`_column_terms`) of ``P.T fine`` to ``out``."""
+    j0, j1, c, r0, r1, nonzero = term
+    if nonzero is not None:
+        terms = _two_rows(r0, r1, nonzero, [c], lambda rows: entries[c, rows] * fine[rows])
+        if terms is not None:
+            out[j0:j1] += terms
+    else:
+        out[j0:j1] += np.bincount(first[r0:r1] + (c - j0), weights=entries[c, r0:r1] * fine[r0:r1],
+                                  minlength=j1 - j0)
+
+
+def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order, empty=np.empty, fine=None):
+    """Lower banded form of P.T P (bandwidth order - 1), ``BLOCK`` coarse columns at a time.
+    With ``fine``, returns ``(bands, P.T fine)``, the products computed in the same pass."""
     k = order
+    right = None if fine is None else _zeros(n_coarse)
     # Fortran order, as LAPACK takes it (no copy); each block of columns is summed in a
     # contiguous block (in cache) and then copied in.
-    bands = np.empty((n_coarse, k)).T
+    bands = empty((n_coarse, k)).T
     block, start = None, None
     for j0, j1, c, r0, r1, nonzero in column_terms:
         if j0 != start:
             if block is not None:
                 bands[:, start:start + block.shape[1]] = block
-            block, start = np.zeros((k, j1 - j0)), j0
+            block, start = _zeros((k, j1 - j0)), j0
         for d in range(k - c):
             if nonzero is not None:
                 terms = _two_rows(r0, r1, nonzero, [c, c + d],
@@ -804,9 +932,11 @@ def _banded_gram_p(p_entries, p_first, column_terms, n_coarse, order):
                     p_first[r0:r1] + (c - j0), weights=p_entries[c, r0:r1] * p_entries[c + d, r0:r1],
                     minlength=j1 - j0,
                 )
+        if right is not None:
+            _transpose_term(p_entries, p_first, (j0, j1, c, r0, r1, nonzero), fine, right)
     if block is not None:
         bands[:, start:start + block.shape[1]] = block
-    return bands
+    return bands if right is None else (bands, right)
 
 
 def _column_terms(p_entries, p_first, n_coarse, order, runs):
@@ -843,7 +973,9 @@ def _two_rows(r0, r1, nonzero, entries, product):
     terms = [product(slice(r0 + e, r1, 2)) for e in range(2) if all(nonzero[e][c] for c in entries)]
     if not terms:
         return None
-    return terms[0] + terms[1] if len(terms) == 2 else terms[0]
+    if len(terms) == 2:
+        terms[0] += terms[1]  # a product of its own: summed in its place
+    return terms[0]
 
 
 def _in_pairs(p_first, r0, r1, first_column, columns):
@@ -869,18 +1001,19 @@ def _column_blocks(p_first, n_coarse, order):
         yield int(edges[b]), int(edges[b + 1]), [(bounds[c][b], bounds[c][b + 1]) for c in range(order)]
 
 
-def _banded_gram_q(q_entries, remaining, order):
+def _banded_gram_q(q_entries, remaining, order, empty=np.empty, each_block=None):
     """Lower banded form of Q.T Q: columns j and j + d overlap on order + 1 - 2d fine rows when
     they belong to the same packed sequence (``remaining[j] >= d``), and not at all otherwise.
     ``remaining`` None: one sequence, where they always do (a factor of 1 left out). The
     diagonal is 1: the columns are normalised to unit length (the sum of their squares would
-    differ from 1 by rounding alone)."""
+    differ from 1 by rounding alone). ``each_block(j0, j1)``, if given, is called after each block
+    of columns (while they are in cache)."""
     k = order
     m = q_entries.shape[1]
-    bands = np.empty((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
+    bands = empty((m, k // 2 + 1)).T  # Fortran order, as LAPACK takes it (no copy)
     for j0 in range(0, m, BLOCK):  # in cache; element by element, so no bit changes
         j1 = min(j0 + BLOCK, m)
-        block = np.zeros((k // 2 + 1, j1 - j0))
+        block = _zeros((k // 2 + 1, j1 - j0))
         block[0] = 1.0
         for d in range(1, min(k // 2 + 1, m)):
             stop = min(j1, m - d)  # column j + d exists
@@ -893,6 +1026,8 @@ def _banded_gram_q(q_entries, remaining, order):
                     term *= same
                 block[d, :stop - j0] += term
         bands[:, j0:j1] = block
+        if each_block is not None:
+            each_block(j0, j1)
     return bands
 
 
@@ -944,12 +1079,19 @@ class Bases:
         self.order = order
         self.levels = levels
         self.lengths = lengths
-        fine, n_fine = np.concatenate(knots), lengths
+        # Room for the knots and every operator of every level in one block (_Arena).
+        room, n = 8 * (int(lengths.sum()) + order * len(lengths)) + 8 * _Arena.ALIGN, lengths
+        for _ in range(levels):
+            coarser = order + (n - order) // 2
+            room += _Arena.size(order, int(n.sum()), int(coarser.sum()), len(n))
+            n = coarser
+        arena = _Arena(room)
+        fine, n_fine = np.concatenate(knots, out=arena.empty(int(lengths.sum()) + order * len(lengths))), lengths
         self._knots = [fine]
         self._levels = []
         for _ in range(levels):
-            coarse, n_coarse = _coarsen_packed(fine, n_fine, order)
-            self._levels.append(_Level(coarse, fine, n_fine, n_coarse, order))
+            coarse, n_coarse = _coarsen_packed(fine, n_fine, order, arena.empty)
+            self._levels.append(_Level(coarse, fine, n_fine, n_coarse, order, arena))
             self._knots.append(coarse)
             self.detail_lengths = n_fine - n_coarse
             fine, n_fine = coarse, n_coarse
@@ -1183,7 +1325,7 @@ def _as_basis(knots, order, levels):
                 _recent = None
 
         reference = weakref.ref(knots, forget)
-        _recent = (reference, built.knots[0].copy(), order, built)
+        _recent = (reference, built.knots[0], order, built)  # the basis's own copy of the knots
     return built
 
 
