@@ -212,3 +212,22 @@ class Welded:
         inverse[order] = rank[group]
         welded = vertices[np.sort(first_of_group)]
         return cls(welded, inverse[faces] if len(faces) else faces, inverse)
+
+
+def locality_order(vertices):
+    """An order of the vertices along a Morton (Z-order) curve of a 1024^3 grid over their box:
+    vertices near each other in space are mostly near each other in the order."""
+    vertices = np.asarray(vertices, dtype=float)
+    if len(vertices) == 0:
+        return np.zeros(0, dtype=np.int64)
+    low, size = vertices.min(axis=0), float(np.max(np.ptp(vertices, axis=0)))
+    cells = np.clip((vertices - low) * (1023.0 / size if size > 0 else 0.0), 0, 1023).astype(np.int64)
+    code = np.zeros(len(vertices), dtype=np.int64)
+    for axis in range(3):
+        x = cells[:, axis]
+        x = (x | (x << 16)) & 0x30000FF
+        x = (x | (x << 8)) & 0x300F00F
+        x = (x | (x << 4)) & 0x30C30C3
+        x = (x | (x << 2)) & 0x9249249
+        code |= x << axis
+    return np.argsort(code, kind="stable")

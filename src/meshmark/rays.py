@@ -14,12 +14,11 @@ from __future__ import annotations
 from functools import cached_property
 
 import numpy as np
-from embreex import rtcore_scene
-from embreex.mesh_construction import TriangleMesh
 
+from . import _embree
 from ._threads import pool_threads
 from .errors import ParameterError
-from .geometry import cross, dot
+from .geometry import cross, dot, locality_order
 
 # Rays are cast from this far (as a fraction of the bbox diagonal) on either side of the vertex.
 _OFFSET = 1e-6
@@ -120,15 +119,12 @@ class Surface:
             inside = (determinant != 0) & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & (t > 0)
         return np.where(inside, t, np.nan)
 
-    def _cast(self, origins, directions):
-        """First hit of each ray (origins shifted already): triangle index, or -1."""
+    def _cast(self, origins, directions, order=None):
+        """First hit of each ray (origins shifted already): triangle index, or -1. ``order``: a
+        permutation of the rays that puts neighbours together (packets of them cast faster)."""
         if self._scene is None:
-            self._scene = rtcore_scene.EmbreeScene(robust=True)
-            TriangleMesh(self._scene, self.vertices.astype(np.float32), self.faces.astype(np.int32))
-        result = self._scene.run(
-            origins.astype(np.float32), directions.astype(np.float32), query="INTERSECT", output=1
-        )
-        return result["primID"].astype(np.int64)
+            self._scene = _embree.scene(self.vertices.astype(np.float32), self.faces)
+        return self._scene.intersect(origins.astype(np.float32), directions.astype(np.float32), order=order)
 
     def _exact_distance(self, origins, directions, triangle):
         """Ray parameter of the hit on the plane of ``triangle``, in float64 (``origins`` and
@@ -297,11 +293,12 @@ class Surface:
         d = directions[pending]
         target = targets[pending]
         r = rho[pending]
+        order = locality_order(target)  # both casts' rays, neighbours together
         for sign in (1.0, -1.0):
             # Outward from just inside the target, then inward from just outside it.
             start = target - sign * eps * d
             ray = sign * d
-            found = self._cast(start, ray)
+            found = self._cast(start, ray, order)
             ok = found >= 0
             t = np.full(len(pending), np.nan)
             t[ok] = self._exact_distance(start[ok], ray[ok], found[ok])

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse
 
 from ._threads import on_threads
-from .geometry import bbox_diagonal
+from .geometry import bbox_diagonal, locality_order as _locality_order
 
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
 # about 1,000 Laplacian iterations at lambda 0.03; denser low powers follow light smoothing.
@@ -344,7 +344,7 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
     the ``(len(walks) * len(POWERS), len(rows))`` result is the change of the distance along each
     ray that the k-th change of :func:`_smoothings` makes, bit for bit.
 
-    The products are made with the vertices in a locality order (:func:`_locality_order`), where
+    The products are made with the vertices in a locality order (:func:`meshmark.geometry.locality_order`), where
     each row's neighbours are near it in memory: a product of a million-vertex walk then takes
     about half the time. Each row keeps its entries in their order, so every sum is the walk's.
     ``stop`` (a ``threading.Event``), once set, ends the work early: None is returned.
@@ -393,25 +393,6 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
             return None
         made.append(table)
     return made[0] if len(made) == 1 else np.concatenate(made) if made else np.zeros((0, len(wanted)))
-
-
-def _locality_order(vertices):
-    """An order of the vertices along a Morton (Z-order) curve of a 1024^3 grid over their box:
-    vertices near each other in space are mostly near each other in the order."""
-    vertices = np.asarray(vertices, dtype=float)
-    if len(vertices) == 0:
-        return np.zeros(0, dtype=np.int64)
-    low, size = vertices.min(axis=0), float(np.max(np.ptp(vertices, axis=0)))
-    cells = np.clip((vertices - low) * (1023.0 / size if size > 0 else 0.0), 0, 1023).astype(np.int64)
-    code = np.zeros(len(vertices), dtype=np.int64)
-    for axis in range(3):
-        x = cells[:, axis]
-        x = (x | (x << 16)) & 0x30000FF
-        x = (x | (x << 8)) & 0x300F00F
-        x = (x | (x << 4)) & 0x30C30C3
-        x = (x | (x << 2)) & 0x9249249
-        code |= x << axis
-    return np.argsort(code, kind="stable")
 
 
 def _reordered(walk, order, rank):
