@@ -143,3 +143,30 @@ def test_coordinates_double_precision_cannot_compute_with_are_named(scale):
     problem = range_problem(vertices)
     assert problem and "rescale the mesh" in problem
     assert range_problem(vertices / scale * 1e60) is None and range_problem(vertices / scale * 1e-60) is None
+
+
+def test_sorted_query_gives_each_point_the_answer_it_gets_alone():
+    from scipy.spatial import cKDTree
+
+    from meshmark.geometry import sorted_query
+
+    rng = np.random.default_rng(2)
+    tree = cKDTree(rng.random((5000, 3)))
+    points = rng.random((3000, 3)) * 1.2 - 0.1
+    for options in ({}, {"k": 3}, {"k": 1, "distance_upper_bound": 0.02}):
+        expected = tree.query(points, **options)
+        got = sorted_query(tree, points, **options)
+        for a, b in zip(got, expected):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_locality_order_puts_neighbours_together():
+    from meshmark.geometry import locality_order
+
+    rng = np.random.default_rng(1)
+    points = rng.random((20000, 3))
+    order = locality_order(points)
+    assert sorted(order) == list(range(len(points)))
+    step = np.linalg.norm(np.diff(points[order], axis=0), axis=1)
+    random_step = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    assert np.median(step) < 0.2 * np.median(random_step)

@@ -18,7 +18,7 @@ import numpy as np
 from . import _embree
 from ._threads import pool_threads
 from .errors import ParameterError
-from .geometry import cross, dot, locality_order
+from .geometry import cross, dot, locality_order, sorted_query
 
 # Rays are cast from this far (as a fraction of the bbox diagonal) on either side of the vertex.
 _OFFSET = 1e-6
@@ -162,10 +162,10 @@ class Surface:
             # cropped-off part cost ~25 times more); the others get the unbounded query's
             # neighbours, the same as without reach.
             bound = np.nextafter(reach + self._longest_edge, np.inf)
-            distance, _ = self._tree.query(points, k=1, distance_upper_bound=bound, workers=pool_threads())
+            distance, _ = sorted_query(self._tree, points, k=1, distance_upper_bound=bound, workers=pool_threads())
             owners = np.flatnonzero(np.isfinite(distance))
             points = points[owners]
-        _, nearest = self._tree.query(points, k=k, workers=pool_threads())  # one core per job under --jobs
+        _, nearest = sorted_query(self._tree, points, k=k, workers=pool_threads())  # one core per job under --jobs
         nearest = np.asarray(nearest).reshape(len(points), -1)
         owner = np.repeat(owners, nearest.shape[1])
         vertex = nearest.ravel()

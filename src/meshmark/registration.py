@@ -32,7 +32,7 @@ from itertools import permutations, product
 import numpy as np
 
 from .errors import ParameterError
-from .geometry import bbox_diagonal, corners, cross, length, same_array, unit_normals, vertex_normals
+from .geometry import bbox_diagonal, corners, cross, length, same_array, sorted_query, unit_normals, vertex_normals
 from ._threads import pool_threads
 
 # Sizes of the point sets used by the stages; chosen so that 2-million-vertex meshes
@@ -423,7 +423,13 @@ def _kd_tree(points, **options):
 
 def _query(tree, points, **options):
     """Nearest-neighbour query; threads only pay off for large batches."""
-    return tree.query(points, workers=pool_threads() if len(points) > 5_000 else 1, **options)
+    if len(points) <= _SORTED_QUERIES:
+        return tree.query(points, workers=1, **options)
+    return sorted_query(tree, points, workers=pool_threads(), **options)
+
+
+# Batches larger than this are queried in a locality order (below) and on every core allowed.
+_SORTED_QUERIES = 5_000
 
 
 def _subsample(count, limit, rng):
