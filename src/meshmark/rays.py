@@ -11,6 +11,7 @@ an edge: they are intersected exactly, in double precision, with the triangles n
 """
 from __future__ import annotations
 
+import os
 from functools import cached_property
 
 import numpy as np
@@ -124,7 +125,10 @@ class Surface:
         permutation of the rays that puts neighbours together (packets of them cast faster)."""
         if self._scene is None:
             self._scene = _embree.scene(self.vertices.astype(np.float32), self.faces)
-        return self._scene.intersect(origins.astype(np.float32), directions.astype(np.float32), order=order)
+        # On every core allowed (MESHMARK_THREADS): a cast is on detection's critical path.
+        threads = pool_threads() if pool_threads() > 0 else (os.cpu_count() or 1)
+        return self._scene.intersect(origins.astype(np.float32), directions.astype(np.float32), order=order,
+                                     threads=threads)
 
     def _exact_distance(self, origins, directions, triangle):
         """Ray parameter of the hit on the plane of ``triangle``, in float64 (``origins`` and
