@@ -32,11 +32,12 @@ LANES = 16
 # RTCRayHit16 in 4-byte fields of LANES lanes each: the ray's org_x, org_y, org_z, tnear, dir_x,
 # dir_y, dir_z, time, tfar, mask, id, flags, then the hit's Ng_x, Ng_y, Ng_z, u, v, primID,
 # geomID, instID[levels] and, in builds with instance arrays, instPrimID[levels]. Nothing after
-# geomID is read, so each packet gets room for several instance levels whatever the build.
+# geomID is read; each packet has room for two instance levels (embreex builds with one).
 _ORG, _DIR, _TFAR, _MASK = 0, 4, 8, 9
 _PRIM_ID, _GEOM_ID, _INST_ID = 17, 18, 19
-_FIELDS = 32
+_FIELDS = 24
 _ALIGN = 64  # packets and their valid masks start on 64-byte boundaries
+_BLOCK = 16 * 1024  # rays filled in and cast at a time (a buffer of 1.5 MB)
 
 _SCENE_FLAG_ROBUST = 1 << 2
 _GEOMETRY_TYPE_TRIANGLE = 0
@@ -155,37 +156,45 @@ class SharedScene:
     def intersect(self, origins, directions, order=None, threads=1):
         """First triangle each ray meets (int64, -1: none), for float32 ``origins`` and
         ``directions`` (k, 3). ``order``, a permutation of the rays, is the order they are
-        packed in (neighbours together: faster); ``threads`` share the packets (each call
-        releases the GIL)."""
+        packed in (neighbours together: faster); ``threads`` share the blocks of packets (each
+        call releases the GIL)."""
         k = len(origins)
-        packets = -(-k // LANES)
-        fields = _aligned((packets, _FIELDS, LANES), np.float32)
-        lane = np.zeros(packets * LANES, dtype=np.float32)  # one field of every packet
-        for first, values in ((_ORG, origins), (_DIR, directions)):
-            for axis in range(3):
-                lane[:k] = values[:, axis] if order is None else values[order, axis]
-                fields[:, first + axis] = lane.reshape(packets, LANES)
-        fields[:, _TFAR] = _FAR  # tnear and time stay 0, like embreex's
-        words = fields.view(np.uint32)
-        words[:, [_MASK, _PRIM_ID, _GEOM_ID, _INST_ID]] = _INVALID_ID  # the mask: every bit
-        valid = _aligned((packets, LANES), np.int32)
-        valid.reshape(-1)[:k] = -1  # the last packet's spare lanes stay off
-        intersect, scene = self._library.rtcIntersect16, self._scene
-        base, valid_base = fields.ctypes.data, valid.ctypes.data
-        step, valid_step = _FIELDS * LANES * 4, LANES * 4
+        if order is not None:
+            origins, directions = origins[order], directions[order]
+        found = np.empty(k, dtype=np.int64)
+        blocks = [(start, min(k, start + _BLOCK)) for start in range(0, k, _BLOCK)]
 
-        def cast(first, last):
-            for p in range(first, last):
-                intersect(valid_base + p * valid_step, scene, base + p * step, None)
-
-        bounds = np.linspace(0, packets, max(1, min(threads, packets)) + 1).astype(int)
-        workers = [threading.Thread(target=cast, args=(bounds[i], bounds[i + 1])) for i in range(1, len(bounds) - 1)]
+        def cast(share):
+            # One block's packets at a time, in a buffer of this thread's own that stays in cache.
+            fields = _aligned((_BLOCK // LANES, _FIELDS, LANES), np.float32)
+            valid = _aligned((_BLOCK // LANES, LANES), np.int32)
+            words = fields.view(np.uint32)
+            lane = np.empty(_BLOCK, dtype=np.float32)
+            intersect, scene = self._library.rtcIntersect16, self._scene
+            base, valid_base = fields.ctypes.data, valid.ctypes.data
+            step, valid_step = _FIELDS * LANES * 4, LANES * 4
+            for start, stop in share:
+                size = stop - start
+                packets = -(-size // LANES)
+                for first, values in ((_ORG, origins), (_DIR, directions)):
+                    for axis in range(3):
+                        lane[:size] = values[start:stop, axis]
+                        lane[size:] = 0.0
+                        fields[:, first + axis] = lane.reshape(-1, LANES)
+                fields[:, _TFAR] = _FAR  # tnear and time stay 0, like embreex's
+                words[:, [_MASK, _PRIM_ID, _GEOM_ID, _INST_ID]] = _INVALID_ID  # the mask: every bit
+                valid.fill(0)
+                valid.reshape(-1)[:size] = -1  # a last packet's spare lanes stay off
+                for p in range(packets):
+                    intersect(valid_base + p * valid_step, scene, base + p * step, None)
+                found[start:stop] = words[:, _PRIM_ID].reshape(-1)[:size]
+        shares = [blocks[i::max(1, threads)] for i in range(max(1, min(threads, len(blocks))))]
+        workers = [threading.Thread(target=cast, args=(share,)) for share in shares[1:]]
         for worker in workers:
             worker.start()
-        cast(bounds[0], bounds[1])
+        cast(shares[0] if shares else [])
         for worker in workers:
             worker.join()
-        found = words[:, _PRIM_ID].reshape(-1)[:k].astype(np.int64)
         found[found == _INVALID_ID] = -1
         if order is None:
             return found
