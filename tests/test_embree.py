@@ -1,5 +1,6 @@
 """Embree scenes: the ctypes backend sharing numpy arrays gives embreex's triangle for every ray."""
 import os
+import sys
 import threading
 
 import numpy as np
@@ -117,3 +118,26 @@ def test_casts_on_two_threads_at_once_give_the_same_triangles(blob):
         worker.join()
     for result in results:
         np.testing.assert_array_equal(result, expected)
+
+
+def _cast_in_a_scene_of_its_own(rays):
+    vertices, faces, origins, directions = rays
+    scene = _embree.scene(vertices, faces)
+    return type(scene).__name__, scene.intersect(origins, directions, threads=2)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork is a Linux start method here")
+def test_a_forked_child_casts_in_a_device_of_its_own(blob):
+    import multiprocessing
+
+    vertices, faces, centre = blob
+    if _embree.library_path() is None:
+        pytest.skip("no Embree library to call")
+    v32 = (vertices - centre).astype(np.float32)
+    origins, directions = _rays(vertices - centre, np.zeros(3), np.random.default_rng(6))
+    rays = (v32, faces, origins, directions)
+    expected = _cast_in_a_scene_of_its_own(rays)  # the parent's device exists before the fork
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        name, found = pool.apply_async(_cast_in_a_scene_of_its_own, (rays,)).get(timeout=120)
+    assert name == "SharedScene" == expected[0]
+    np.testing.assert_array_equal(found, expected[1])

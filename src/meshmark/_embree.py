@@ -47,7 +47,7 @@ _INVALID_ID = 0xFFFFFFFF
 _FAR = 1e37  # embreex's tfar for rays without a given length
 
 _LOCK = threading.Lock()
-_LOADED = {}  # "library": (library, device) or (None, None), made once
+_LOADED = {}  # process id: (library, device) or (None, None), made once per process
 
 
 def library_path():
@@ -92,9 +92,10 @@ def _bind(path):
 
 
 def _library():
-    """(library, device), made once per process; (None, None) when there is no usable library."""
+    """(library, device), made once per process; (None, None) when there is no usable library.
+    A forked child makes its own device: its parent's thread pool did not come with it."""
     with _LOCK:
-        if "library" not in _LOADED:
+        if os.getpid() not in _LOADED:
             library = device = None
             path = library_path()
             if path is not None:
@@ -103,8 +104,8 @@ def _library():
                     device = library.rtcNewDevice(None)  # embreex's: the default configuration
                 except (OSError, AttributeError):
                     library = None
-            _LOADED["library"] = (library, device) if library is not None and device else (None, None)
-        return _LOADED["library"]
+            _LOADED[os.getpid()] = (library, device) if library is not None and device else (None, None)
+        return _LOADED[os.getpid()]
 
 
 def _aligned(shape, dtype):
