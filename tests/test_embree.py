@@ -123,7 +123,7 @@ def test_casts_on_two_threads_at_once_give_the_same_triangles(blob):
 def _cast_in_a_scene_of_its_own(rays):
     vertices, faces, origins, directions = rays
     scene = _embree.scene(vertices, faces)
-    return type(scene).__name__, scene.intersect(origins, directions, threads=2)
+    return type(scene).__name__, scene.intersect(origins, directions, threads=2), os.getpid() in _embree._LOADED
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork is a Linux start method here")
@@ -138,6 +138,6 @@ def test_a_forked_child_casts_in_a_device_of_its_own(blob):
     rays = (v32, faces, origins, directions)
     expected = _cast_in_a_scene_of_its_own(rays)  # the parent's device exists before the fork
     with multiprocessing.get_context("fork").Pool(1) as pool:
-        name, found = pool.apply_async(_cast_in_a_scene_of_its_own, (rays,)).get(timeout=120)
-    assert name == "SharedScene" == expected[0]
+        name, found, own_device = pool.apply_async(_cast_in_a_scene_of_its_own, (rays,)).get(timeout=120)
+    assert name == "SharedScene" == expected[0] and own_device
     np.testing.assert_array_equal(found, expected[1])
