@@ -1,5 +1,6 @@
 """The command line: exit codes, JSON reports, refusing to overwrite, one-line errors, a fast start."""
 import json
+import os
 import subprocess
 import sys
 
@@ -175,6 +176,24 @@ def test_the_command_line_answers_without_loading_the_heavy_modules(args):
     done = subprocess.run([sys.executable, "-c", MODULES_AFTER, *args], capture_output=True, text=True, check=True)
     loaded = {name.partition(".")[0] for name in done.stderr.splitlines()[-1].split()}
     assert done.stdout.strip() and not loaded & HEAVY_MODULES, sorted(loaded & HEAVY_MODULES)
+
+
+THREAD_TIMEOUT = """
+import os, sys
+from meshmark.cli import main
+import numpy
+print(os.environ.get("OPENBLAS_THREAD_TIMEOUT"))
+"""
+
+
+@pytest.mark.parametrize("given, expected", [(None, "4"), ("12", "12")])
+def test_the_command_line_lets_idle_openblas_threads_sleep_unless_told_otherwise(given, expected):
+    # Set before numpy loads OpenBLAS (which reads it then); a value the user set is kept.
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"}
+    if given is not None:
+        env["OPENBLAS_THREAD_TIMEOUT"] = given
+    done = subprocess.run([sys.executable, "-c", THREAD_TIMEOUT], capture_output=True, text=True, check=True, env=env)
+    assert done.stdout.strip() == expected
 
 
 def test_copies_are_issued_and_a_mixed_leak_is_traced_from_the_command_line(tmp_path):

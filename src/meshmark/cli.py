@@ -16,6 +16,13 @@ import click
 
 from ._version import __version__
 
+# OpenBLAS's idle threads spin for about 2^28 cycles after each call before they sleep; through
+# a detection's many small least squares and ICP products that was 4-6 % of its CPU (perf, the
+# 10^6 simplified copy), taken from its other thread. OpenBLAS reads this when numpy loads, which
+# the command line does later; a value already set is kept. The same threads split the same work,
+# so every result is the same.
+os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
+
 EXIT_NOT_DETECTED = 1
 EXIT_ERROR = 2
 EXIT_CLOSED_PIPE = 128 + 13  # as if ended by SIGPIPE, what a shell reports for "yes | head -1"
