@@ -11,15 +11,15 @@ an edge: they are intersected exactly, in double precision, with the triangles n
 """
 from __future__ import annotations
 
+import os
 from functools import cached_property
 
 import numpy as np
-from embreex import rtcore_scene
-from embreex.mesh_construction import TriangleMesh
 
+from . import _embree
 from ._threads import pool_threads
 from .errors import ParameterError
-from .geometry import cross, dot
+from .geometry import cross, dot, locality_order, sorted_query
 
 # Rays are cast from this far (as a fraction of the bbox diagonal) on either side of the vertex.
 _OFFSET = 1e-6
@@ -120,15 +120,15 @@ class Surface:
             inside = (determinant != 0) & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & (t > 0)
         return np.where(inside, t, np.nan)
 
-    def _cast(self, origins, directions):
-        """First hit of each ray (origins shifted already): triangle index, or -1."""
+    def _cast(self, origins, directions, order=None):
+        """First hit of each ray (origins shifted already): triangle index, or -1. ``order``: a
+        permutation of the rays that puts neighbours together (packets of them cast faster)."""
         if self._scene is None:
-            self._scene = rtcore_scene.EmbreeScene(robust=True)
-            TriangleMesh(self._scene, self.vertices.astype(np.float32), self.faces.astype(np.int32))
-        result = self._scene.run(
-            origins.astype(np.float32), directions.astype(np.float32), query="INTERSECT", output=1
-        )
-        return result["primID"].astype(np.int64)
+            self._scene = _embree.scene(self.vertices.astype(np.float32), self.faces)
+        # On every core allowed (MESHMARK_THREADS): a cast is on detection's critical path.
+        threads = pool_threads() if pool_threads() > 0 else (os.cpu_count() or 1)
+        return self._scene.intersect(origins.astype(np.float32), directions.astype(np.float32), order=order,
+                                     threads=threads)
 
     def _exact_distance(self, origins, directions, triangle):
         """Ray parameter of the hit on the plane of ``triangle``, in float64 (``origins`` and
@@ -166,10 +166,10 @@ class Surface:
             # cropped-off part cost ~25 times more); the others get the unbounded query's
             # neighbours, the same as without reach.
             bound = np.nextafter(reach + self._longest_edge, np.inf)
-            distance, _ = self._tree.query(points, k=1, distance_upper_bound=bound, workers=pool_threads())
+            distance, _ = sorted_query(self._tree, points, k=1, distance_upper_bound=bound, workers=pool_threads())
             owners = np.flatnonzero(np.isfinite(distance))
             points = points[owners]
-        _, nearest = self._tree.query(points, k=k, workers=pool_threads())  # one core per job under --jobs
+        _, nearest = sorted_query(self._tree, points, k=k, workers=pool_threads())  # one core per job under --jobs
         nearest = np.asarray(nearest).reshape(len(points), -1)
         owner = np.repeat(owners, nearest.shape[1])
         vertex = nearest.ravel()
@@ -297,11 +297,12 @@ class Surface:
         d = directions[pending]
         target = targets[pending]
         r = rho[pending]
+        order = locality_order(target)  # both casts' rays, neighbours together
         for sign in (1.0, -1.0):
             # Outward from just inside the target, then inward from just outside it.
             start = target - sign * eps * d
             ray = sign * d
-            found = self._cast(start, ray)
+            found = self._cast(start, ray, order)
             ok = found >= 0
             t = np.full(len(pending), np.nan)
             t[ok] = self._exact_distance(start[ok], ray[ok], found[ok])
