@@ -5,7 +5,7 @@ Run: python benchmarks/performance.py [--quick] [--json FILE] [--keep DIR]
 Full mode (31 minutes at load average 6-8 on this 2-core machine, most of it the 10^7 step):
 
 1. the transform: ``hartley_judd`` + ``analyze`` + ``synthesize`` of 10^6 sorted lognormal values
-   (order 4, 3 levels) against numpy's sort of the same 10^6 values unsorted; target <= 20x;
+   (order 4, 3 levels) against numpy's in-place sort of the same 10^6 values unsorted; target <= 20x;
 2. catalogues: 8 meshes of 40,962 vertices (the demo blob, one seed each, binary PLY),
    ``meshmark embed FOLDER -o OUT`` and ``meshmark detect OUT --original FOLDER`` with ``--jobs 2``
    against ``--jobs 1``, start-up included; target >= 1.8x; the outputs must be byte-identical
@@ -95,9 +95,14 @@ def transform(repeat):
     sort_times, transform_times = [], []
     error = 0.0
     for _ in range(repeat):  # alternating, so that both see the same machine
+        # In place, on a copy made outside the timer: the sort alone, not whether the allocator
+        # still holds freed pages for its result (the transform's freed operators go back to
+        # the system, which made a sort that allocates up to 30 % slower after it).
+        unsorted = raw.copy()
         start = time.perf_counter()
-        np.sort(raw)
+        unsorted.sort()
         sort_times.append(time.perf_counter() - start)
+        del unsorted
         start = time.perf_counter()
         knots = bnbw.hartley_judd(values, 4)
         coeffs = bnbw.analyze(values, knots, 4, 3)
