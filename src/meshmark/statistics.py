@@ -143,13 +143,14 @@ class Decision:
     p-value): +1 where the copy agrees with the key's pattern, -1 where it carries the pattern
     with its sign reversed. A detected copy's ``polarity`` says which; ``ber`` and
     ``correlation`` are those of the bits read with that sign undone (the complement of the
-    decoded bits for an inverted copy), and of the bits as decoded when nothing is detected.
+    decoded bits for an inverted copy), and of the bits as decoded (``decoded_ber``,
+    ``decoded_correlation``) when nothing is detected.
     """
 
     detected: bool
     p_value: float
-    correlation: float | None
-    ber: float | None
+    decoded_correlation: float | None
+    decoded_ber: float | None
     p_bits: float | None = None
     p_slots: float | None = None
     z: float | None = None
@@ -166,15 +167,22 @@ class Decision:
     def inverted(self):
         return self.polarity == INVERTED
 
+    @property
+    def ber(self):
+        if self.decoded_ber is None or not self.inverted:
+            return self.decoded_ber
+        return 1.0 - self.decoded_ber
+
+    @property
+    def correlation(self):
+        if self.decoded_correlation is None or not self.inverted:
+            return self.decoded_correlation
+        return -self.decoded_correlation
+
     def with_p_value(self, p_value, false_alarm):
-        """The same evidence under another p-value (a Bonferroni correction, a second test):
-        detected again against ``false_alarm``, its BER and correlation read with the sign undone
-        only if it is detected inverted now."""
-        detected = bool(p_value <= false_alarm)
-        changed = replace(self, detected=detected, p_value=p_value)
-        if changed.inverted != self.inverted and self.ber is not None:
-            changed.ber, changed.correlation = 1.0 - self.ber, -self.correlation
-        return changed
+        """The same evidence under another p-value (a Bonferroni correction, a second test),
+        detected again against ``false_alarm``."""
+        return replace(self, detected=bool(p_value <= false_alarm), p_value=p_value)
 
 
 def decide(bits, expected_bits, terms, false_alarm, erased=None):
