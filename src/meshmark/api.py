@@ -662,12 +662,11 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
             reg_report = {**reg_report, "symmetric_poses": len(poses), "symmetric_poses_read": len(readings)}
         # An inverted copy (the key's pattern with its sign reversed) is read with the sign undone:
         # its bits, their scores (which trace reads the fingerprints from) and the message.
-        polarity = decision.polarity
-        bit_scores = decoding.undo_polarity(extraction.scores, -1 if polarity == statistics.INVERTED else 1)
+        bit_scores = decoding.undo_polarity(extraction.scores, -1 if decision.inverted else 1)
         # The complement of the decoded bits, as the decision's BER counts them.
-        bits = (1 - extraction.bits).astype(np.uint8) if polarity == statistics.INVERTED else extraction.bits
+        bits = (1 - extraction.bits).astype(np.uint8) if decision.inverted else extraction.bits
         sections = extraction.sections
-        if polarity == statistics.INVERTED:
+        if decision.inverted:
             # Agreement with the bits as read, sign undone (not with the reversed pattern).
             sections = [{**section, "agreement": -section["agreement"]} if "agreement" in section else section
                         for section in sections]
@@ -684,7 +683,7 @@ def detect(suspect, original, key, *, record=None, message=None, false_alarm=DEF
             correlation=decision.correlation,
             ber=decision.ber,
             p_false_positive=decision.p_value,
-            polarity=polarity,
+            polarity=decision.polarity,
             evidence={"p_bits": decision.p_bits, "p_slots": decision.p_slots, "z": decision.z, **extraction.findings},
             threshold=statistics.threshold(n_bits, false_alarm),
             message=decoded_message,

@@ -421,15 +421,16 @@ def _kd_tree(points, **options):
     return cKDTree(points, **options)
 
 
+# Batches larger than this are queried in a locality order and on every core allowed.
+_SORTED_QUERIES = 5_000
+
+
 def _query(tree, points, **options):
     """Nearest-neighbour query; threads only pay off for large batches."""
     if len(points) <= _SORTED_QUERIES:
         return tree.query(points, workers=1, **options)
     return sorted_query(tree, points, workers=pool_threads(), **options)
 
-
-# Batches larger than this are queried in a locality order (below) and on every core allowed.
-_SORTED_QUERIES = 5_000
 
 
 def _subsample(count, limit, rng):

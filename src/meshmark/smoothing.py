@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse
 
 from ._threads import on_threads
-from .geometry import bbox_diagonal, locality_order as _locality_order
+from .geometry import bbox_diagonal, locality_order
 
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
 # about 1,000 Laplacian iterations at lambda 0.03; denser low powers follow light smoothing.
@@ -353,7 +353,7 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
     progress = {} if progress is None else progress
     if "context" not in progress:
         original = np.asarray(original, dtype=float)
-        order = _locality_order(original)
+        order = locality_order(original)
         rank = np.empty_like(order)
         rank[order] = np.arange(len(order))
         with np.errstate(divide="ignore", invalid="ignore"):  # rays beside their surface are never measured
