@@ -456,7 +456,7 @@ class _Level:
             factor = self.__dict__["p_cholesky"] = _cholesky(gram)  # what the cached property would hold
         else:
             right = self.p_transpose_times(fine)
-        return scipy.linalg.cho_solve_banded((factor, True), right, check_finite=False, overwrite_b=True)
+        return _solve(factor, right)
 
     def detail(self, fine):
         """Detail coefficients of the fine sequence: ``(Q.T Q) detail = Q.T fine``."""
@@ -469,7 +469,7 @@ class _Level:
             factor = self.__dict__["q_cholesky"] = _cholesky(gram)
         else:
             right = self.q_transpose_times(fine)
-        return scipy.linalg.cho_solve_banded((factor, True), right, check_finite=False, overwrite_b=True)
+        return _solve(factor, right)
 
     def synthesize(self, coarse, detail):
         if self.single:
@@ -492,12 +492,86 @@ def _cholesky(gram):
     """Lower banded Cholesky factor of a Gram matrix in lower banded form, in its place: LAPACK's
     ``pbtrf`` as ``scipy.linalg.cholesky_banded`` calls it, without that function's copy (and
     without a transposed copy: the bands are built in Fortran order)."""
-    factor, info = scipy.linalg.lapack.dpbtrf(gram, lower=1, overwrite_ab=1)
+    if _PBTRF is not None and gram.flags.f_contiguous and gram.dtype == np.float64:
+        factor, info = gram, _PBTRF(gram)
+    else:
+        factor, info = scipy.linalg.lapack.dpbtrf(gram, lower=1, overwrite_ab=1)
     if info > 0:
         raise np.linalg.LinAlgError(f"{info}-th leading minor not positive definite")
     if info < 0:
         raise ValueError(f"illegal value in {-info}-th argument of internal pbtrf")
     return factor
+
+
+def _solve(factor, right):
+    """``right`` overwritten by the solution of ``L L.T x = right`` (``factor`` from
+    :func:`_cholesky`): LAPACK's ``pbtrs``, as ``scipy.linalg.cho_solve_banded`` calls it."""
+    if _PBTRS is not None and factor.flags.f_contiguous and right.flags.c_contiguous and right.dtype == np.float64:
+        info = _PBTRS(factor, right)
+        if info < 0:
+            raise ValueError(f"illegal value in {-info}-th argument of internal pbtrs")
+        return right
+    return scipy.linalg.cho_solve_banded((factor, True), right, check_finite=False, overwrite_b=True)
+
+
+def _banded_lapack():
+    """LAPACK's ``dpbtrf`` and ``dpbtrs`` (lower, one right-hand side) called through ctypes,
+    or ``(None, None)`` where that is not available.
+
+    scipy's own wrappers (``scipy.linalg.lapack``) hold the GIL while LAPACK runs, so a second
+    thread can do nothing meanwhile; a ctypes call releases it (two factorisations on two
+    threads, or numpy's arithmetic beside one, run side by side). The functions are the ones
+    scipy's wrappers call: ``scipy.linalg.cython_lapack`` exports their addresses for
+    compiled code (numba takes them the same way), so the factors and solutions are the same
+    bits (``tests/test_bnbw.py`` compares them)."""
+    try:
+        import ctypes
+
+        import scipy.linalg.cython_lapack as cython_lapack
+
+        capsules = cython_lapack.__pyx_capi__
+        name = ctypes.pythonapi.PyCapsule_GetName
+        name.restype, name.argtypes = ctypes.c_char_p, [ctypes.py_object]
+        pointer = ctypes.pythonapi.PyCapsule_GetPointer
+        pointer.restype, pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+        integer, address = ctypes.POINTER(ctypes.c_int), ctypes.c_void_p
+        # void dpbtrf(char *uplo, int *n, int *kd, double *ab, int *ldab, int *info) and
+        # void dpbtrs(char *uplo, int *n, int *kd, int *nrhs, double *ab, int *ldab, double *b,
+        # int *ldb, int *info): LAPACK's Fortran arguments, all by reference.
+        signatures = {"dpbtrf": (ctypes.c_char_p, integer, integer, address, integer, integer),
+                      "dpbtrs": (ctypes.c_char_p, integer, integer, integer, address, integer, address, integer,
+                                 integer)}
+        found = {}
+        for function, arguments in signatures.items():
+            capsule = capsules[function]
+            if b"int *" not in name(capsule):  # LAPACK's integers as C ints, not 64-bit ones
+                return None, None
+            found[function] = ctypes.CFUNCTYPE(None, *arguments)(pointer(capsule, name(capsule)))
+    except Exception:  # another scipy, or no ctypes: scipy's wrappers, the same results
+        return None, None
+
+    def number(value):
+        return ctypes.byref(ctypes.c_int(value))
+
+    def pbtrf(bands):
+        rows, n = bands.shape
+        info = ctypes.c_int(0)
+        found["dpbtrf"](b"L", number(n), number(rows - 1), bands.ctypes.data, number(rows), ctypes.byref(info))
+        return info.value
+
+    def pbtrs(factor, right):
+        rows, n = factor.shape
+        if right.shape != (n,):
+            raise ValueError(f"right-hand side of shape {right.shape} for a factor of {n} columns")
+        info = ctypes.c_int(0)
+        found["dpbtrs"](b"L", number(n), number(rows - 1), number(1), factor.ctypes.data, number(rows),
+                        right.ctypes.data, number(max(n, 1)), ctypes.byref(info))
+        return info.value
+
+    return pbtrf, pbtrs
+
+
+_PBTRF, _PBTRS = _banded_lapack()
 
 
 def _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order, empty=np.empty):
