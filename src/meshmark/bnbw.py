@@ -41,11 +41,14 @@ from __future__ import annotations
 import bisect
 import threading
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property
 
 import numpy as np
 import scipy.linalg
 import scipy.sparse
+
+from ._threads import second_core
 
 __all__ = [
     "hartley_judd",
@@ -64,6 +67,9 @@ MAX_ORDER = 12
 # Rows (or windows, or columns) per block of the operator builds: the temporaries of a block
 # stay in cache, and every result is computed the same way whatever the block size.
 BLOCK = 16384
+# Values from which an analysis builds the operators that do not depend on the values on a
+# second core (starting a thread costs some 0.1 ms; 10^5 values take some 20 ms).
+SECOND_CORE_FROM = 50_000
 
 
 def min_length(order=4, levels=3):
@@ -1184,12 +1190,35 @@ class Bases:
         return values
 
     def analyze(self, values):
-        """``[approximation_L, detail_L, ..., detail_1]``, each packed over the sequences."""
+        """``[approximation_L, detail_L, ..., detail_1]``, each packed over the sequences.
+
+        A long sequence's operators that do not depend on the values (``Q``, the Gram matrices
+        and their factors, but for the first level's ``P.T P``) are built on a second core,
+        where the process may use one (:func:`meshmark._threads.second_core`), in the order
+        this thread needs them while it works down the levels: LAPACK (called through ctypes)
+        and numpy's arithmetic release the GIL. The same operations on the same numbers, so
+        the same bits either way."""
         current = self._check_values(values)
-        details = []
-        for step in self._levels:
-            details.append(step.detail(current))
-            current = step.coarse(current)
+        pool, ready = None, {}
+        if self.length >= SECOND_CORE_FROM and second_core() and _PBTRF is not None:
+            pool = ThreadPoolExecutor(1, thread_name_prefix="meshmark-bnbw")
+            for i, step in enumerate(self._levels):
+                if i > 0:  # level 1's P.T P is built here, with P.T x in the same pass
+                    ready["p", i] = pool.submit(lambda s=step: s.p_cholesky)
+                ready["q", i] = pool.submit(lambda s=step: s.q_cholesky)
+        try:
+            details = []
+            for i, step in enumerate(self._levels):
+                if ("p", i) in ready:
+                    ready["p", i].result()
+                coarse = step.coarse(current)
+                if ("q", i) in ready:
+                    ready["q", i].result()
+                details.append(step.detail(current))
+                current = coarse
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)  # after an error, what is left is not needed
         return [current] + details[::-1]
 
     def analyze_detail(self, values):
