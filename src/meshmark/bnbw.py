@@ -41,14 +41,12 @@ from __future__ import annotations
 import bisect
 import threading
 import weakref
-from concurrent.futures import ThreadPoolExecutor
-from functools import cached_property
 
 import numpy as np
 import scipy.linalg
 import scipy.sparse
 
-from ._threads import second_core
+from ._threads import on_threads, second_core
 
 __all__ = [
     "hartley_judd",
@@ -67,8 +65,8 @@ MAX_ORDER = 12
 # Rows (or windows, or columns) per block of the operator builds: the temporaries of a block
 # stay in cache, and every result is computed the same way whatever the block size.
 BLOCK = 16384
-# Values from which an analysis builds the operators that do not depend on the values on a
-# second core (starting a thread costs some 0.1 ms; 10^5 values take some 20 ms).
+# Values from which an analysis builds its operators on two cores (starting a thread costs some
+# 0.1 ms; an analysis of 10^5 values some 20 ms).
 SECOND_CORE_FROM = 50_000
 
 
@@ -121,15 +119,32 @@ def hartley_judd(values, order=4):
     n = len(values)
     if n < order:
         raise ValueError(f"a spline of order {order} needs at least {order} values, got {n}")
-    steps = np.diff(values)
+    if not (np.isfinite(values[0]) and np.isfinite(values[-1])):
+        raise ValueError("values must be finite (no NaN or Inf)")
+    span = values[-1] - values[0]
+    chords = np.empty(n - 1)
+
+    def chords_of(part):
+        # The chords of some steps, in place of the steps; False if one is negative or NaN.
+        step = np.subtract(values[part.start + 1:part.stop + 1], values[part], out=chords[part])
+        if not np.all(step >= 0):
+            return False
+        if span > 0:
+            np.divide(step, span, out=step)
+        else:
+            step.fill(0.0)
+        np.hypot(1.0 / max(n - 1, 1), step, out=step)
+        return True
+
+    # A long sequence's chords half on each core (on_threads: where the process may use two),
+    # np.hypot being most of the time (some 10 ns a value).
+    half = (n - 1) // 2 if n >= SECOND_CORE_FROM else 0
+    parts = [slice(0, half), slice(half, n - 1)] if half else [slice(0, n - 1)]
     # Ascending steps (none NaN) between finite ends: every value finite, in one pass fewer.
-    if not (np.isfinite(values[0]) and np.isfinite(values[-1]) and np.all(steps >= 0)):
+    if not all(on_threads([lambda part=part: chords_of(part) for part in parts])):
         if not np.all(np.isfinite(values)):
             raise ValueError("values must be finite (no NaN or Inf)")
         raise ValueError("values must be ascending (sort them first)")
-    span = values[-1] - values[0]
-    rise = np.divide(steps, span, out=steps) if span > 0 else np.zeros(n - 1)
-    chords = np.hypot(1.0 / max(n - 1, 1), rise, out=rise)
     # Sums written in place of the arrays they are built from (no concatenated copies, and
     # the chords' running sums in the knots' own array: one fresh array fewer).
     knots = np.empty(n + order)
@@ -257,6 +272,8 @@ class _Level:
     use, because reading or writing only the coarsest details needs ``Q`` at that level alone and
     no factor at all for synthesis.
 
+    Every operator, ``P`` included, is built on first use and kept (:func:`_kept`).
+
     Parameters
     ----------
     coarse, fine : ndarray
@@ -273,8 +290,8 @@ class _Level:
         self.n_fine = int(n_fine.sum())
         self.n_coarse = int(n_coarse.sum())
         self._empty = np.empty if arena is None else arena.empty
-        self.p_entries, self.p_first, self.p_runs = _knot_insertion_rows(coarse, fine, n_fine, n_coarse, order,
-                                                                         self._empty)
+        self._knots = (coarse, fine, n_fine, n_coarse)
+        self._made = {}  # the operators built so far, by name (_kept)
         n_detail = n_fine - n_coarse
         self._sizes = (n_fine, n_detail)
         self.single = len(n_fine) == 1  # windows 0, 2, 4, ...: strided slices, no index arrays
@@ -283,27 +300,53 @@ class _Level:
         self.typical = int(_starts(n_detail)[longest] + n_detail[longest] // 2)
 
     # P[i, p_first[i] + c] = p_entries[c, i]; column j of Q covers fine rows
-    # window[j] .. window[j] + order: Q[window[j] + a, j] = q_entries[a, j]. Built when first
-    # used, and in closed form for one sequence (the packed form costs some 15 ms at 10^6).
-    @cached_property
+    # window[j] .. window[j] + order: Q[window[j] + a, j] = q_entries[a, j].
+    @property
+    def p_entries(self):
+        return self._p[0]
+
+    @property
+    def p_first(self):
+        return self._p[1]
+
+    @property
+    def p_runs(self):
+        return self._p[2]
+
+    @property
+    def _p(self):
+        return _kept(self._made, "p", lambda: _knot_insertion_rows(*self._knots, self.order, self._empty))
+
+    # Built when first used, and in closed form for one sequence (the packed form costs some
+    # 15 ms at 10^6).
+    @property
     def window(self):
+        return _kept(self._made, "window", self._window)
+
+    def _window(self):
         if self.single:
             return 2 * np.arange(self.n_detail)
         n_fine, _ = self._sizes
         sequence, local = self._local
         return _starts(n_fine)[sequence] + 2 * local
 
-    @cached_property
+    @property
     def remaining(self):
         """Later windows of the same sequence, ``remaining[j]`` for window ``j``."""
+        return _kept(self._made, "remaining", self._remaining)
+
+    def _remaining(self):
         if self.single:
             return np.arange(self.n_detail - 1, -1, -1)
         _, n_detail = self._sizes
         sequence, local = self._local
         return n_detail[sequence] - 1 - local
 
-    @cached_property
+    @property
     def _local(self):
+        return _kept(self._made, "local", self._local_numbers)
+
+    def _local_numbers(self):
         n_fine, n_detail = self._sizes
         sequence = np.repeat(np.arange(len(n_fine)), n_detail)
         return sequence, np.arange(len(sequence)) - _starts(n_detail)[sequence]
@@ -312,22 +355,25 @@ class _Level:
     def n_detail(self):
         return self.n_fine - self.n_coarse
 
-    @cached_property
+    @property
     def q_entries(self):
+        return _kept(self._made, "q_entries", self._q_entries)
+
+    def _q_entries(self):
         # One sequence's windows as a range (len, slices and items are all that is read).
         window = range(0, 2 * self.n_detail, 2) if self.single else self.window
         return _detail_columns(self.p_entries, self.p_first, window, self.typical, self.order, self.p_runs,
                                self._empty)
 
-    @cached_property
+    @property
     def p_cholesky(self):
-        return _cholesky(_banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order,
-                                        self._empty))
+        return _kept(self._made, "p_cholesky", lambda: _cholesky(_banded_gram_p(
+            self.p_entries, self.p_first, self.column_terms, self.n_coarse, self.order, self._empty)))
 
-    @cached_property
+    @property
     def q_cholesky(self):
-        return _cholesky(_banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order,
-                                        self._empty))
+        return _kept(self._made, "q_cholesky", lambda: _cholesky(_banded_gram_q(
+            self.q_entries, None if self.single else self.remaining, self.order, self._empty)))
 
     def p_matrix(self):
         k = self.order
@@ -390,9 +436,10 @@ class _Level:
                         block += term
                 out[rows] = block
 
-    @cached_property
+    @property
     def column_terms(self):
-        return _column_terms(self.p_entries, self.p_first, self.n_coarse, self.order, self.p_runs)
+        return _kept(self._made, "column_terms",
+                     lambda: _column_terms(self.p_entries, self.p_first, self.n_coarse, self.order, self.p_runs))
 
     def p_transpose_times(self, fine):
         # Coarse column p_first + c collects entry c of each row: a weighted histogram.
@@ -453,26 +500,26 @@ class _Level:
 
     def coarse(self, fine):
         """Coarse coefficients of the fine sequence: ``(P.T P) coarse = P.T fine``."""
-        factor = self.__dict__.get("p_cholesky")
+        factor = self._made.get("p_cholesky")
         if factor is None:
             # P.T P built now, and P.T fine in the same pass over P (each block of its entries
             # read once, while in cache); the same sums in the same order as apart.
             gram, right = _banded_gram_p(self.p_entries, self.p_first, self.column_terms, self.n_coarse,
                                          self.order, self._empty, fine)
-            factor = self.__dict__["p_cholesky"] = _cholesky(gram)  # what the cached property would hold
+            factor = self._made["p_cholesky"] = _cholesky(gram)  # what p_cholesky would keep
         else:
             right = self.p_transpose_times(fine)
         return _solve(factor, right)
 
     def detail(self, fine):
         """Detail coefficients of the fine sequence: ``(Q.T Q) detail = Q.T fine``."""
-        factor = self.__dict__.get("q_cholesky")
+        factor = self._made.get("q_cholesky")
         if factor is None:
             # Q.T Q built now, and Q.T fine block by block in the same pass over Q (as coarse).
             right = _zeros(self.n_detail)
             gram = _banded_gram_q(self.q_entries, None if self.single else self.remaining, self.order,
                                   self._empty, lambda j0, j1: self._q_transpose_block(fine, j0, j1, right))
-            factor = self.__dict__["q_cholesky"] = _cholesky(gram)
+            factor = self._made["q_cholesky"] = _cholesky(gram)
         else:
             right = self.q_transpose_times(fine)
         return _solve(factor, right)
@@ -483,6 +530,44 @@ class _Level:
             # fine length, whose fresh pages cost more than the sums (some 2 us per 4 kB page).
             return self._q_times_single(detail, out=self.p_times(coarse))
         return self.p_times(coarse) + self.q_times(detail)
+
+
+def _kept(made, name, make):
+    """``made[name]``, made by ``make()`` on first use and kept: a cached property without the
+    lock Python 3.11 takes for all instances while one computes (two threads building two
+    levels' operators would wait for each other). A thread that finds it not made makes it:
+    :meth:`Bases.analyze` gives each to one thread (:class:`_Once`)."""
+    value = made.get(name)
+    if value is None:
+        value = made[name] = make()
+    return value
+
+
+class _Once:
+    """A computation made by the first thread to ask for it (:meth:`get`); a thread asking while
+    another makes it waits for that one, and sees its error if it failed."""
+
+    def __init__(self, make):
+        self._make = make
+        self._lock = threading.Lock()
+        self._done = threading.Event()
+        self._taken = False
+        self._error = None
+
+    def get(self):
+        with self._lock:
+            mine, self._taken = not self._taken, True
+        if mine:
+            try:
+                self._make()
+            except BaseException as error:
+                self._error = error
+            finally:
+                self._done.set()
+        else:
+            self._done.wait()
+        if self._error is not None:
+            raise self._error
 
 
 def _zeros(shape):
@@ -1124,6 +1209,9 @@ class Bases:
     knots : sequence of array_like
         Fine clamped knot vectors, one per sequence (e.g. from :func:`hartley_judd`).
     order, levels : int, optional
+    eager : bool, optional
+        Build every level's ``P`` now (the default); False leaves each to its first use, which
+        lets :meth:`analyze` build them on two cores.
 
     Attributes
     ----------
@@ -1145,7 +1233,7 @@ class Bases:
     True
     """
 
-    def __init__(self, knots, order=4, levels=3):
+    def __init__(self, knots, order=4, levels=3, eager=True):
         knots = [_check_knots(k, order) for k in knots]
         _check_levels(levels)
         if not knots:
@@ -1175,6 +1263,9 @@ class Bases:
             self._knots.append(coarse)
             self.detail_lengths = n_fine - n_coarse
             fine, n_fine = coarse, n_coarse
+        if eager:
+            for step in self._levels:
+                step.p_entries
 
     @property
     def length(self):
@@ -1192,34 +1283,65 @@ class Bases:
     def analyze(self, values):
         """``[approximation_L, detail_L, ..., detail_1]``, each packed over the sequences.
 
-        A long sequence's operators that do not depend on the values (``Q``, the Gram matrices
-        and their factors, but for the first level's ``P.T P``) are built on a second core,
-        where the process may use one (:func:`meshmark._threads.second_core`), in the order
-        this thread needs them while it works down the levels: LAPACK (called through ctypes)
-        and numpy's arithmetic release the GIL. The same operations on the same numbers, so
-        the same bits either way."""
+        A long sequence's operators are built on two cores where the process may use them
+        (:func:`meshmark._threads.second_core`; :meth:`_analyze_on_two_cores`). The same
+        operations on the same numbers, so the same bits either way."""
         current = self._check_values(values)
-        pool, ready = None, {}
         if self.length >= SECOND_CORE_FROM and second_core() and _PBTRF is not None:
-            pool = ThreadPoolExecutor(1, thread_name_prefix="meshmark-bnbw")
-            for i, step in enumerate(self._levels):
-                if i > 0:  # level 1's P.T P is built here, with P.T x in the same pass
-                    ready["p", i] = pool.submit(lambda s=step: s.p_cholesky)
-                ready["q", i] = pool.submit(lambda s=step: s.q_cholesky)
-        try:
-            details = []
-            for i, step in enumerate(self._levels):
-                if ("p", i) in ready:
-                    ready["p", i].result()
-                coarse = step.coarse(current)
-                if ("q", i) in ready:
-                    ready["q", i].result()
-                details.append(step.detail(current))
-                current = coarse
-        finally:
-            if pool is not None:
-                pool.shutdown(cancel_futures=True)  # after an error, what is left is not needed
+            return self._analyze_on_two_cores(current)
+        details = []
+        for step in self._levels:
+            coarse = step.coarse(current)
+            details.append(step.detail(current))
+            current = coarse
         return [current] + details[::-1]
+
+    def _analyze_on_two_cores(self, values):
+        """:meth:`analyze`, with a second thread building what does not depend on the values
+        (``P`` of the coarser levels, ``Q``, the Gram matrices and their factors but for the
+        first level's ``P.T P``, built here with ``P.T x``) in the order this thread will need
+        them, while this one works down the levels. LAPACK (called through ctypes) and numpy's
+        arithmetic release the GIL, so the two overlap. Each operator is built by the first
+        thread to ask for it (:class:`_Once`): this one builds what the other has not started
+        when it gets there, and waits for what the other is building."""
+        levels = self._levels
+        p = [_Once(lambda s=s: s.p_entries) for s in levels]
+
+        def both(first, then):
+            first.get()
+            then()
+
+        factor_p = [None] + [_Once(lambda i=i: both(p[i], lambda: levels[i].p_cholesky)) for i in range(1, len(levels))]
+        factor_q = [_Once(lambda i=i: both(p[i], lambda: levels[i].q_cholesky)) for i in range(len(levels))]
+        # Level 1's P is built here meanwhile; the coarser levels' factors of P.T P are needed
+        # first (the coarse coefficients go down the levels before any detail is solved for).
+        ahead = p[1:] + factor_p[1:2] + factor_q[:1] + factor_p[2:] + factor_q[1:]
+        stop = threading.Event()
+
+        def build_ahead():
+            for task in ahead:
+                if stop.is_set():
+                    return
+                try:
+                    task.get()
+                except BaseException:  # raised again in the thread that needs the operator
+                    return
+
+        thread = threading.Thread(target=build_ahead, name="meshmark-bnbw", daemon=True)
+        thread.start()
+        try:
+            fine = [values]
+            for i, step in enumerate(levels):
+                (factor_p[i] if i else p[0]).get()
+                fine.append(step.coarse(fine[i]))
+            details = []
+            for i, step in enumerate(levels):
+                factor_q[i].get()
+                details.append(step.detail(fine[i]))
+        finally:
+            stop.set()  # after an error, what is left is not needed
+            thread.join()
+        return [fine[-1]] + details[::-1]
 
     def analyze_detail(self, values):
         """Only the coarsest details, ``analyze(values)[1]``, without computing the others."""
@@ -1277,8 +1399,8 @@ class Basis(Bases):
     order, levels : int
     """
 
-    def __init__(self, knots, order=4, levels=3):
-        super().__init__([knots], order, levels)
+    def __init__(self, knots, order=4, levels=3, eager=True):
+        super().__init__([knots], order, levels, eager)
         self.knots = self._knots
 
     def matrices(self, level=1):
@@ -1370,7 +1492,8 @@ def analyze(values, knots, order=4, levels=3):
     >>> [len(c) for c in coeffs]
     [13, 9, 18]
     """
-    return _as_basis(knots, order, levels).analyze(values)
+    # P left to the analysis, which builds it on two cores where it may.
+    return _as_basis(knots, order, levels, eager=False).analyze(values)
 
 
 def synthesize(coeffs, knots, order=4):
@@ -1410,7 +1533,7 @@ def synthesize(coeffs, knots, order=4):
 _recent = None
 
 
-def _as_basis(knots, order, levels):
+def _as_basis(knots, order, levels, eager=True):
     global _recent
     if isinstance(knots, Basis):
         return knots
@@ -1420,7 +1543,7 @@ def _as_basis(knots, order, levels):
         if (owner() is knots and built_order == order and built.levels == levels
                 and np.array_equal(copy, knots)):  # not changed in place since
             return built
-    built = Basis(knots, order, levels)
+    built = Basis(knots, order, levels, eager)
     if isinstance(knots, np.ndarray):
         def forget(_, entry=None):
             global _recent
