@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.interpolate import BSpline
 
-from meshmark import bnbw
+from meshmark import _threads, bnbw
 
 ORDERS = [2, 3, 4, 5]
 
@@ -301,6 +301,85 @@ def test_factors_built_with_the_right_hand_sides_equal_those_built_apart(order, 
                 np.testing.assert_array_equal(x, y)
             for x, y in zip(fused.analyze(values), want):  # and again, with the factors built
                 np.testing.assert_array_equal(x, y)
+
+
+def analysis_results(knots, values, order, eager):
+    """Coefficients, synthesis and every operator of a three-level analysis (``Bases``)."""
+    b = bnbw.Bases(knots, order, 3, eager=eager)
+    coeffs = b.analyze(values)
+    steps = [(s.p_entries, s.p_first, s.q_entries, s.p_cholesky, s.q_cholesky) for s in b._levels]
+    return coeffs, b.synthesize(coeffs), steps
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_analysis_on_two_cores_equals_the_analysis_on_one(order, monkeypatch):
+    """A long sequence's analysis builds its operators on two threads (each by the first to ask
+    for it); on one core (``MESHMARK_THREADS=1``) one thread builds them in turn. The knots'
+    chords are computed a half on each core. Same bits, for one and for packed sequences,
+    with P built up front or left to the analysis."""
+    rng = np.random.default_rng(60 + order)
+    parts = [np.sort(rng.lognormal(size=n)) for n in (bnbw.min_length(order, 3), 900, 3000)]
+    monkeypatch.setattr(bnbw, "BLOCK", 64)  # many blocks, as a long sequence has
+    monkeypatch.setattr(bnbw, "SECOND_CORE_FROM", 100)
+    # Even on a machine of one core (but for MESHMARK_THREADS=1, as _threads.second_core).
+    monkeypatch.setattr(bnbw, "second_core", lambda: _threads.pool_threads() != 1)
+    monkeypatch.setattr(_threads, "second_core", lambda: _threads.pool_threads() != 1)
+    ran = []
+    two_cores = bnbw.Bases._analyze_on_two_cores
+    monkeypatch.setattr(bnbw.Bases, "_analyze_on_two_cores", lambda self, v: ran.append(1) or two_cores(self, v))
+    results = {}
+    for threads in ("1", ""):
+        monkeypatch.setenv("MESHMARK_THREADS", threads)
+        knots = [bnbw.hartley_judd(p, order) for p in parts]
+        results[threads] = [knots] + [analysis_results(k, v, order, eager)
+                                      for k, v in (([knots[2]], parts[2]), (knots, np.concatenate(parts)))
+                                      for eager in (True, False)]
+    assert len(ran) == 4  # the four analyses with MESHMARK_THREADS unset, none with it 1
+    for got, want in zip(arrays_of(results[""]), arrays_of(results["1"])):
+        np.testing.assert_array_equal(got, want)
+    monkeypatch.setenv("MESHMARK_THREADS", "")
+    for bad, message in ((np.inf, "finite"), (np.nan, "finite"), (-1.0, "ascending")):
+        values = parts[2].copy()
+        values[-10] = bad  # in the second half
+        with pytest.raises(ValueError, match=message):
+            bnbw.hartley_judd(values, order)
+
+
+def test_an_error_on_the_second_thread_is_raised_by_the_analysis(monkeypatch):
+    values = np.sort(np.random.default_rng(9).lognormal(size=3000))
+    knots = bnbw.hartley_judd(values)
+    monkeypatch.setattr(bnbw, "SECOND_CORE_FROM", 100)
+    monkeypatch.setattr(bnbw, "second_core", lambda: True)
+
+    def failing(*args, **kwargs):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    monkeypatch.setattr(bnbw, "_banded_gram_q", failing)  # Q.T Q: built on the second thread
+    with pytest.raises(np.linalg.LinAlgError, match="not positive definite"):
+        bnbw.Bases([knots], 4, 3, eager=False).analyze(values)
+    assert not any(t.name.startswith("meshmark-bnbw") for t in __import__("threading").enumerate())
+
+
+@pytest.mark.skipif(bnbw._PBTRF is None, reason="LAPACK through ctypes not available")
+def test_banded_lapack_through_ctypes_equals_scipys_wrappers():
+    """The factorisations and solves call LAPACK through ctypes (which releases the GIL): the
+    same bits as scipy's wrappers, and the same error for a matrix that is not positive
+    definite."""
+    import scipy.linalg
+
+    rng = np.random.default_rng(10)
+    for bands, n in ((2, 1), (3, 7), (4, 5000)):
+        gram = np.asfortranarray(rng.random((bands, n)))
+        gram[0] += bands
+        want = scipy.linalg.lapack.dpbtrf(gram, lower=1)[0]
+        got = bnbw._cholesky(gram.copy(order="F"))
+        np.testing.assert_array_equal(got, want)
+        right = rng.random(n)
+        solved = scipy.linalg.cho_solve_banded((want, True), right, check_finite=False)
+        np.testing.assert_array_equal(bnbw._solve(got, right.copy()), solved)
+    singular = np.asfortranarray(np.array([[1.0, -1.0, 1.0], [1.0, 1.0, 0.0]]))
+    with pytest.raises(np.linalg.LinAlgError, match="2-th leading minor"):
+        bnbw._cholesky(singular)
 
 
 @pytest.mark.parametrize("order", ORDERS)
