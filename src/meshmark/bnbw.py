@@ -65,9 +65,11 @@ MAX_ORDER = 12
 # Rows (or windows, or columns) per block of the operator builds: the temporaries of a block
 # stay in cache, and every result is computed the same way whatever the block size.
 BLOCK = 16384
-# Values from which an analysis builds its operators on two cores (starting a thread costs some
-# 0.1 ms; an analysis of 10^5 values some 20 ms).
-SECOND_CORE_FROM = 50_000
+# Values from which an analysis builds its operators on two cores, and the knots' chords are
+# computed a half on each. Measured by hand (hartley_judd + analyze + synthesize, best of 15,
+# one thread against two): 10^5 values now gained, now lost (31-34 ms against 25-38 ms),
+# 2x10^5 gained (58-65 against 44-61 ms), 5x10^5 and 10^6 gain a quarter to a third.
+SECOND_CORE_FROM = 200_000
 
 
 def min_length(order=4, levels=3):
