@@ -24,6 +24,10 @@ what is used is built: reading or writing only the coarsest details (:meth:`Base
 :meth:`Bases.synthesize_detail`) needs ``Q`` at the coarsest level alone, and synthesis needs no
 Cholesky factor, so the cost hardly grows with the number of levels.
 
+A long sequence (``SECOND_CORE_FROM`` values or more) is analysed on two threads where the
+process may use two cores (:func:`meshmark._threads.second_core`): LAPACK, called through ctypes,
+and numpy's arithmetic release the GIL. The results are the same bits on one thread or two.
+
 Examples
 --------
 >>> import numpy as np
