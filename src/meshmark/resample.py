@@ -22,7 +22,7 @@ import numpy as np
 from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from ._threads import lower_priority, on_threads
-from .smoothing import cancel_along_rays, cancel_smoothing, lazy_walks, ray_fields
+from .smoothing import cancel_along_rays, cancel_smoothing, fields_context, lazy_walks, ray_fields
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -225,11 +225,12 @@ def smoothing_fields(layout, stop=None):
 
     Detection may make them ahead (``stop`` given), at a low priority, on the thread that
     prepared the layout, while it registers and resamples a suspect of another connectivity;
-    ``stop``, once set, ends that early and None is returned. Each part (the walks, each walk's
-    table) is made by the first thread to ask for it; a resampling that needs a part still being
-    made ahead stops that and does not wait for it (a thread of low priority may be slow to end):
-    it builds the walks itself, and goes on with a table from where the other thread got, each
-    walk's table on a core of its own."""
+    ``stop``, once set, ends that early and None is returned. Made ahead, the walks' products go
+    in turn, so a resampling that needs the tables before they are made finds every walk equally
+    far: it stops that thread, does not wait for it (a thread of low priority may be slow to
+    end), and goes on from where it got, each walk's table on a core of its own. The walks are
+    made by the first thread to ask for them; a resampling that finds them still being made
+    ahead builds them itself."""
     if stop is not None:
         lower_priority()  # made in case: the suspect's registration and resampling come first
         if stop.is_set():
@@ -243,23 +244,18 @@ def smoothing_fields(layout, stop=None):
     walks = once.get("walks", lambda: _walks_of(layout), wait=waits)
     rows = np.flatnonzero(readable_vertices(layout))
     normals = layout.vertex_normals.T
+    # Shared by every thread that makes part of the tables: the locality order made once.
+    progress = once.get("progress", dict)
+    fields_context(layout.vertices, layout.rays, normals, rows, progress)
 
-    def table(k):
-        # A resampling that finds a table still being made ahead goes on from where that got
-        # (the stopped thread ends at its next product, whenever it gets the core).
-        progress = once.get(("progress", k), dict)
-        return once.get(("fields", k), lambda: ray_fields([walks[k]], layout.vertices, layout.rays, normals, rows,
-                                                          stop=stop, progress=progress), wait=waits)
+    def tables(which=None):
+        return ray_fields(walks, layout.vertices, layout.rays, normals, rows, stop=stop, progress=progress,
+                          which=which)
 
-    tasks = [lambda k=k: table(k) for k in range(len(walks))]
-    if stop is None:
-        return rows, on_threads(tasks)
-    tables = []
-    for task in tasks:
-        tables.append(task())
-        if tables[-1] is None:
-            return None
-    return rows, tables
+    if stop is not None:
+        made = tables()
+        return None if made is None else (rows, np.split(made, len(walks)))
+    return rows, on_threads([lambda k=k: tables([k]) for k in range(len(walks))])
 
 
 def _layout_walks(layout):

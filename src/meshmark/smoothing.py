@@ -338,7 +338,7 @@ def _smoothings(walks, original):
             yield smoothed - original
 
 
-def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
+def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, which=None):
     """The smoothing columns of :func:`cancel_along_rays` on the vertices ``rows`` (indices; the
     ones whose deviation may be measured), all of them depending on the original alone: row k of
     the ``(len(walks) * len(POWERS), len(rows))`` result is the change of the distance along each
@@ -347,10 +347,59 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
     The products are made with the vertices in a locality order (:func:`meshmark.geometry.locality_order`), where
     each row's neighbours are near it in memory: a product of a million-vertex walk then takes
     about half the time. Each row keeps its entries in their order, so every sum is the walk's.
+    The walks' products are made in turn, one of each at a time, so that work stopped part of the
+    way has taken every walk equally far (the threads that go on from there get equal shares).
     ``stop`` (a ``threading.Event``), once set, ends the work early: None is returned.
-    ``progress`` (a dict), when given, keeps what is made as it is made, and a call given the
-    same dict goes on from there: another thread can take over work that was stopped."""
+    ``progress`` (a dict), when given, keeps what is made as it is made (the locality order made
+    once for all walks, each walk's state by its index, each table once made), and a call given
+    the same dict goes on from there: other threads can take over work that was stopped, one walk
+    each (``which``: the indices of the walks whose tables are wanted, every walk by default)."""
     progress = {} if progress is None else progress
+    order, rank, start, along, wanted = fields_context(original, rays, normals, rows, progress)
+    which = range(len(walks)) if which is None else which
+
+    def stopped():
+        return stop is not None and stop.is_set()
+
+    def advance(k):
+        # One product of walk k and the table rows it completes: True once its table is made.
+        # The state after each product is replaced whole, so that whoever goes on reads one that
+        # holds together; a stopped thread stores nothing more (a state it stores as it stops
+        # has the same values). The table's rows are filled in place.
+        ordered, power, smoothed, done, table = progress.get(k) or (_reordered(walks[k], order, rank), 0, start, 0,
+                                                                    np.empty((len(POWERS), len(wanted))))
+        if power < POWERS[done]:
+            smoothed, power = ordered @ smoothed, power + 1
+            if stopped():
+                return None
+        while done < len(POWERS) and power == POWERS[done]:
+            table[done] = np.einsum("ij,ij->i", smoothed - start, along)[wanted]
+            done += 1
+        if done < len(POWERS):
+            progress[k] = (ordered, power, smoothed, done, table)
+            return False
+        progress[("table", k)] = table  # kept before the state goes, so a reader finds one of them
+        progress.pop(k, None)  # the walk's copy and its last power are not kept
+        return True
+
+    pending = [k for k in which if ("table", k) not in progress]
+    while pending:
+        for k in list(pending):
+            if stopped():
+                return None
+            finished = advance(k)
+            if finished is None:
+                return None
+            if finished:
+                pending.remove(k)
+    made = [progress[("table", k)] for k in which]
+    return made[0] if len(made) == 1 else np.concatenate(made) if made else np.zeros((0, len(wanted)))
+
+
+def fields_context(original, rays, normals, rows, progress):
+    """What :func:`ray_fields` needs for every walk (the locality order, its inverse, the
+    original and the rays' ``along`` vectors in it, and where ``rows`` lie in it), made once and
+    kept in ``progress``."""
     if "context" not in progress:
         original = np.asarray(original, dtype=float)
         order = locality_order(original)
@@ -359,40 +408,7 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
         with np.errstate(divide="ignore", invalid="ignore"):  # rays beside their surface are never measured
             along = _along(rays[order], normals[order])
         progress["context"] = (order, rank, original[order], along, rank[np.asarray(rows, dtype=np.int64)])
-    order, rank, start, along, wanted = progress["context"]
-
-    def stopped():
-        return stop is not None and stop.is_set()
-
-    def fields(k, walk):
-        if stopped():
-            return None
-        # The state after each product, replaced whole, so that whoever goes on reads one that
-        # holds together; a stopped thread stores nothing more (a state it stores as it stops
-        # has the same values). The table's rows are filled in place.
-        state = progress.get(k) or (_reordered(walk, order, rank), 0, start, 0,
-                                    np.empty((len(POWERS), len(wanted))))
-        ordered, power, smoothed, done, table = state
-        for index in range(done, len(POWERS)):
-            while power < POWERS[index]:
-                if stopped():
-                    return None
-                smoothed, power = ordered @ smoothed, power + 1
-                if stopped():
-                    return None
-                progress[k] = (ordered, power, smoothed, index, table)
-            table[index] = np.einsum("ij,ij->i", smoothed - start, along)[wanted]
-            progress[k] = (ordered, power, smoothed, index + 1, table)
-        progress.pop(k, None)  # the walk's copy and its last power are not kept
-        return table
-
-    made = []
-    for k, walk in enumerate(walks):
-        table = fields(k, walk)
-        if table is None:
-            return None
-        made.append(table)
-    return made[0] if len(made) == 1 else np.concatenate(made) if made else np.zeros((0, len(wanted)))
+    return progress["context"]
 
 
 def _reordered(walk, order, rank):
