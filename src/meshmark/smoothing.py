@@ -275,9 +275,13 @@ def _vertex_change(coefficients, original, templates):
 def _local_level(values, known, walk, steps=REWEIGHT_STEPS):
     """The mean of ``values`` over the ``known`` vertices near each vertex (``steps`` of the
     averaging operator ``walk``); 0 where no known vertex is near."""
-    total, count = np.where(known, values, 0.0), known.astype(float)
-    for _ in range(steps):
-        total, count = walk @ total, walk @ count
+    def spread(vector):
+        for _ in range(steps):
+            vector = walk @ vector
+        return vector
+
+    # Two chains of products that do not depend on each other: each on a core of its own.
+    total, count = on_threads([lambda: spread(np.where(known, values, 0.0)), lambda: spread(known.astype(float))])
     return np.where(count > 0, total / np.where(count > 0, count, 1.0), 0.0)
 
 
@@ -525,16 +529,21 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
 
     made = fields() if fields is not None else None
     walks = _walks(walks, original, faces)
-    columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
-    columns += [along[:, axis] for axis in range(3)]  # translation
+    scale = np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)
     if made is not None:
         rows, tables = made
         position = np.searchsorted(rows, np.flatnonzero(known))
-        columns += [values for table in tables for values in table[:, position]]
+        # Filled block by block: the values stacking the columns gives, in a third of its time.
+        design = np.empty((len(position), 4 + sum(len(table) for table in tables)))
+        design[:, 0], design[:, 1:4] = scale, along  # scale, translation
+        start = 4
+        for table in tables:
+            design[:, start : start + len(table)] = table[:, position].T
+            start += len(table)
     else:
-        columns += _smoothing_columns(walks, original, field)
-    design = np.stack(columns, axis=1)
-    del columns, made
+        design = np.stack([scale] + [along[:, axis] for axis in range(3)] + _smoothing_columns(walks, original, field),
+                          axis=1)
+    del made
     # 28 coefficients need far fewer rows than a million: fitted on an even stride of them (as
     # cancel_smoothing's), the fit is taken out of every row.
     stride = max(1, -(-len(measured) // FIT_VERTICES))
