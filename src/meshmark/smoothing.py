@@ -27,6 +27,11 @@ import scipy.sparse
 from ._threads import on_threads
 from .geometry import bbox_diagonal, locality_order
 
+try:  # the kernel behind scipy's `csr_matrix @ dense`, called with an output made once
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # another scipy: `@` (the same sums)
+    _csr_matvecs = None
+
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
 # about 1,000 Laplacian iterations at lambda 0.03; denser low powers follow light smoothing.
 POWERS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
@@ -365,22 +370,37 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, w
     def stopped():
         return stop is not None and stop.is_set()
 
+    states, spares = {}, {}
+
     def advance(k):
         # One product of walk k and the table rows it completes: True once its table is made.
-        # The state after each product is replaced whole, so that whoever goes on reads one that
-        # holds together; a stopped thread stores nothing more (a state it stores as it stops
-        # has the same values). The table's rows are filled in place.
-        ordered, power, smoothed, done, table = progress.get(k) or (_reordered(walks[k], order, rank), 0, start, 0,
-                                                                    np.empty((len(POWERS), len(wanted))))
+        # Work that may be stopped keeps its state in `progress` after each product, replaced
+        # whole and in a fresh array, so that whoever goes on reads one that holds together; a
+        # stopped thread stores nothing more (a state it stores as it stops has the same values).
+        # Work nobody stops keeps its state to itself, its products going into two arrays of its
+        # own in turn. The table's rows are filled in place.
+        state = states.get(k) or progress.get(k)
+        if state is None:
+            state = (_reordered(walks[k], order, rank), 0, start, 0, np.empty((len(POWERS), len(wanted))))
+            if stop is not None:  # the walk's copy in locality order is not made again by whoever goes on
+                progress[k] = state
+        ordered, power, smoothed, done, table = state
         if power < POWERS[done]:
-            smoothed, power = ordered @ smoothed, power + 1
+            if stop is None:
+                spare = spares.setdefault(k, (np.empty_like(start), np.empty_like(start)))
+                smoothed = _product_into(ordered, smoothed, spare[0] if smoothed is not spare[0] else spare[1])
+            else:
+                smoothed = ordered @ smoothed
+            power += 1
             if stopped():
                 return None
         while done < len(POWERS) and power == POWERS[done]:
             table[done] = np.einsum("ij,ij->i", smoothed - start, along)[wanted]
             done += 1
         if done < len(POWERS):
-            progress[k] = (ordered, power, smoothed, done, table)
+            states[k] = (ordered, power, smoothed, done, table)
+            if stop is not None:
+                progress[k] = states[k]
             return False
         progress[("table", k)] = table  # kept before the state goes, so a reader finds one of them
         progress.pop(k, None)  # the walk's copy and its last power are not kept
@@ -398,6 +418,18 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, w
                 pending.remove(k)
     made = [progress[("table", k)] for k in which]
     return made[0] if len(made) == 1 else np.concatenate(made) if made else np.zeros((0, len(wanted)))
+
+
+def _product_into(walk, x, out):
+    """``walk @ x`` for a CSR ``walk`` and a C-contiguous (n, k) float ``x``, written into the
+    C-contiguous ``out``: scipy's own kernel of that product, so the same sums to the bit, without
+    the fresh zeroed (n, k) array each product of ``@`` takes (pages the system must clear)."""
+    if _csr_matvecs is None or walk.dtype != np.float64 or x.dtype != np.float64:
+        out[...] = walk @ x
+        return out
+    out.fill(0.0)
+    _csr_matvecs(walk.shape[0], walk.shape[1], x.shape[1], walk.indptr, walk.indices, walk.data, x.ravel(), out.ravel())
+    return out
 
 
 def fields_context(original, rays, normals, rows, progress):
