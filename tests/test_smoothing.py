@@ -173,6 +173,13 @@ def test_ray_fields_are_the_fields_of_the_smoothings_and_go_on_after_a_stop(bump
     resumed = ray_fields(walks[1:], vertices, rays, normals, rows, progress=progress)
     assert np.array_equal(resumed, expected[len(POWERS):])
     assert 0 not in progress  # nothing of the walk kept once its table is made
+    # Both walks stopped part of the way have gone equally far, and one thread per walk goes on.
+    progress = {}
+    assert ray_fields(walks, vertices, rays, normals, rows, stop=AfterProducts(41), progress=progress) is None
+    assert abs(progress[0][1] - progress[1][1]) <= 1 and progress[0][1] > 5
+    each = [ray_fields(walks, vertices, rays, normals, rows, progress=progress, which=[k]) for k in (1, 0)]
+    assert np.array_equal(np.concatenate(each[::-1]), expected)
+    assert np.array_equal(ray_fields(walks, vertices, rays, normals, rows, progress=progress), expected)  # kept
 
 
 def test_the_fit_along_rays_with_fields_made_ahead_is_the_fit_without(bumpy, marked):
