@@ -27,6 +27,11 @@ import scipy.sparse
 from ._threads import on_threads
 from .geometry import bbox_diagonal, locality_order
 
+try:  # the kernel behind scipy's `csr_matrix @ dense`, called with an output made once
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # another scipy: `@` (the same sums)
+    _csr_matvecs = None
+
 # Powers of the lazy walks (I + P) / 2 that make up the fit. Power 64 of the uniform walk is
 # about 1,000 Laplacian iterations at lambda 0.03; denser low powers follow light smoothing.
 POWERS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
@@ -275,9 +280,13 @@ def _vertex_change(coefficients, original, templates):
 def _local_level(values, known, walk, steps=REWEIGHT_STEPS):
     """The mean of ``values`` over the ``known`` vertices near each vertex (``steps`` of the
     averaging operator ``walk``); 0 where no known vertex is near."""
-    total, count = np.where(known, values, 0.0), known.astype(float)
-    for _ in range(steps):
-        total, count = walk @ total, walk @ count
+    def spread(vector):
+        for _ in range(steps):
+            vector = walk @ vector
+        return vector
+
+    # Two chains of products that do not depend on each other: each on a core of its own.
+    total, count = on_threads([lambda: spread(np.where(known, values, 0.0)), lambda: spread(known.astype(float))])
     return np.where(count > 0, total / np.where(count > 0, count, 1.0), 0.0)
 
 
@@ -338,7 +347,7 @@ def _smoothings(walks, original):
             yield smoothed - original
 
 
-def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
+def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, which=None):
     """The smoothing columns of :func:`cancel_along_rays` on the vertices ``rows`` (indices; the
     ones whose deviation may be measured), all of them depending on the original alone: row k of
     the ``(len(walks) * len(POWERS), len(rows))`` result is the change of the distance along each
@@ -347,10 +356,86 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
     The products are made with the vertices in a locality order (:func:`meshmark.geometry.locality_order`), where
     each row's neighbours are near it in memory: a product of a million-vertex walk then takes
     about half the time. Each row keeps its entries in their order, so every sum is the walk's.
+    The walks' products are made in turn, one of each at a time, so that work stopped part of the
+    way has taken every walk equally far (the threads that go on from there get equal shares).
     ``stop`` (a ``threading.Event``), once set, ends the work early: None is returned.
-    ``progress`` (a dict), when given, keeps what is made as it is made, and a call given the
-    same dict goes on from there: another thread can take over work that was stopped."""
+    ``progress`` (a dict), when given, keeps what is made as it is made (the locality order made
+    once for all walks, each walk's state by its index, each table once made), and a call given
+    the same dict goes on from there: other threads can take over work that was stopped, one walk
+    each (``which``: the indices of the walks whose tables are wanted, every walk by default)."""
     progress = {} if progress is None else progress
+    order, rank, start, along, wanted = fields_context(original, rays, normals, rows, progress)
+    which = range(len(walks)) if which is None else which
+
+    def stopped():
+        return stop is not None and stop.is_set()
+
+    states, spares = {}, {}
+
+    def advance(k):
+        # One product of walk k and the table rows it completes: True once its table is made.
+        # Work that may be stopped keeps its state in `progress` after each product, replaced
+        # whole and in a fresh array, so that whoever goes on reads one that holds together; a
+        # stopped thread stores nothing more (a state it stores as it stops has the same values).
+        # Work nobody stops keeps its state to itself, its products going into two arrays of its
+        # own in turn. The table's rows are filled in place.
+        state = states.get(k) or progress.get(k)
+        if state is None:
+            state = (_reordered(walks[k], order, rank), 0, start, 0, np.empty((len(POWERS), len(wanted))))
+            if stop is not None:  # the walk's copy in locality order is not made again by whoever goes on
+                progress[k] = state
+        ordered, power, smoothed, done, table = state
+        if power < POWERS[done]:
+            if stop is None:
+                spare = spares.setdefault(k, (np.empty_like(start), np.empty_like(start)))
+                smoothed = _product_into(ordered, smoothed, spare[0] if smoothed is not spare[0] else spare[1])
+            else:
+                smoothed = ordered @ smoothed
+            power += 1
+            if stopped():
+                return None
+        while done < len(POWERS) and power == POWERS[done]:
+            table[done] = np.einsum("ij,ij->i", smoothed - start, along)[wanted]
+            done += 1
+        if done < len(POWERS):
+            states[k] = (ordered, power, smoothed, done, table)
+            if stop is not None:
+                progress[k] = states[k]
+            return False
+        progress[("table", k)] = table  # kept before the state goes, so a reader finds one of them
+        progress.pop(k, None)  # the walk's copy and its last power are not kept
+        return True
+
+    pending = [k for k in which if ("table", k) not in progress]
+    while pending:
+        for k in list(pending):
+            if stopped():
+                return None
+            finished = advance(k)
+            if finished is None:
+                return None
+            if finished:
+                pending.remove(k)
+    made = [progress[("table", k)] for k in which]
+    return made[0] if len(made) == 1 else np.concatenate(made) if made else np.zeros((0, len(wanted)))
+
+
+def _product_into(walk, x, out):
+    """``walk @ x`` for a CSR ``walk`` and a C-contiguous (n, k) float ``x``, written into the
+    C-contiguous ``out``: scipy's own kernel of that product, so the same sums to the bit, without
+    the fresh zeroed (n, k) array each product of ``@`` takes (pages the system must clear)."""
+    if _csr_matvecs is None or walk.dtype != np.float64 or x.dtype != np.float64:
+        out[...] = walk @ x
+        return out
+    out.fill(0.0)
+    _csr_matvecs(walk.shape[0], walk.shape[1], x.shape[1], walk.indptr, walk.indices, walk.data, x.ravel(), out.ravel())
+    return out
+
+
+def fields_context(original, rays, normals, rows, progress):
+    """What :func:`ray_fields` needs for every walk (the locality order, its inverse, the
+    original and the rays' ``along`` vectors in it, and where ``rows`` lie in it), made once and
+    kept in ``progress``."""
     if "context" not in progress:
         original = np.asarray(original, dtype=float)
         order = locality_order(original)
@@ -359,40 +444,7 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None):
         with np.errstate(divide="ignore", invalid="ignore"):  # rays beside their surface are never measured
             along = _along(rays[order], normals[order])
         progress["context"] = (order, rank, original[order], along, rank[np.asarray(rows, dtype=np.int64)])
-    order, rank, start, along, wanted = progress["context"]
-
-    def stopped():
-        return stop is not None and stop.is_set()
-
-    def fields(k, walk):
-        if stopped():
-            return None
-        # The state after each product, replaced whole, so that whoever goes on reads one that
-        # holds together; a stopped thread stores nothing more (a state it stores as it stops
-        # has the same values). The table's rows are filled in place.
-        state = progress.get(k) or (_reordered(walk, order, rank), 0, start, 0,
-                                    np.empty((len(POWERS), len(wanted))))
-        ordered, power, smoothed, done, table = state
-        for index in range(done, len(POWERS)):
-            while power < POWERS[index]:
-                if stopped():
-                    return None
-                smoothed, power = ordered @ smoothed, power + 1
-                if stopped():
-                    return None
-                progress[k] = (ordered, power, smoothed, index, table)
-            table[index] = np.einsum("ij,ij->i", smoothed - start, along)[wanted]
-            progress[k] = (ordered, power, smoothed, index + 1, table)
-        progress.pop(k, None)  # the walk's copy and its last power are not kept
-        return table
-
-    made = []
-    for k, walk in enumerate(walks):
-        table = fields(k, walk)
-        if table is None:
-            return None
-        made.append(table)
-    return made[0] if len(made) == 1 else np.concatenate(made) if made else np.zeros((0, len(wanted)))
+    return progress["context"]
 
 
 def _reordered(walk, order, rank):
@@ -509,16 +561,21 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
 
     made = fields() if fields is not None else None
     walks = _walks(walks, original, faces)
-    columns = [np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)]  # scale
-    columns += [along[:, axis] for axis in range(3)]  # translation
+    scale = np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)
     if made is not None:
         rows, tables = made
         position = np.searchsorted(rows, np.flatnonzero(known))
-        columns += [values for table in tables for values in table[:, position]]
+        # Filled block by block: the values stacking the columns gives, in a third of its time.
+        design = np.empty((len(position), 4 + sum(len(table) for table in tables)))
+        design[:, 0], design[:, 1:4] = scale, along  # scale, translation
+        start = 4
+        for table in tables:
+            design[:, start : start + len(table)] = table[:, position].T
+            start += len(table)
     else:
-        columns += _smoothing_columns(walks, original, field)
-    design = np.stack(columns, axis=1)
-    del columns, made
+        design = np.stack([scale] + [along[:, axis] for axis in range(3)] + _smoothing_columns(walks, original, field),
+                          axis=1)
+    del made
     # 28 coefficients need far fewer rows than a million: fitted on an even stride of them (as
     # cancel_smoothing's), the fit is taken out of every row.
     stride = max(1, -(-len(measured) // FIT_VERTICES))
