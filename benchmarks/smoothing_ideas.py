@@ -19,6 +19,11 @@ the unmarked original, attacked the same way, is the control. Ideas:
   the smoother moved most do not decide the fit of the flat ones; read with ``--window`` too.
   This is how the reweighting was first measured; ``smoothing.py`` now ships it (on the fit's own
   rows), so today this idea adds one more reweighted fit, on every vertex, on top of it;
+- ``twostep``: the fits (on the vertices and along the rays) also hold the changes the
+  detector's own feature-preserving smoother makes to the original (:func:`two_step`, normal
+  smoothing with a thresholded angle weight, then the vertices moved to fit the normals; its
+  own numpy code, not MeshLab's), after 1 to ``--ts-steps`` outer steps at each threshold of
+  ``--ts-thresholds`` (degrees), as more templates beside the lazy walks' powers;
 - ``adaptive``: after a smoothing fit, each slot weighted by the inverse of the local variance
   of the details over ``--window`` slots on either side (``resample.noise_weights``), since
   what the fit leaves varies strongly over the surface.
@@ -34,6 +39,150 @@ import meshmark
 from meshmark import api, attacks, io, resample, smoothing
 
 NONLAZY = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20)
+# The detector's fits as shipped (the ideas replace them in this process).
+_SHIPPED = (smoothing.cancel_smoothing, smoothing.cancel_along_rays, smoothing._smoothing_columns)
+
+
+def _face_normals(vertices, faces):
+    normal = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    length = np.linalg.norm(normal, axis=1)
+    return normal / np.where(length > 0, length, 1.0)[:, None]
+
+
+def two_step(vertices, faces, threshold=60.0, steps=3, normal_steps=20, fit_steps=20, power=2):
+    """Normal-based two-step smoothing (Taubin 2001; Belyaev and Ohtake 2003), written here from
+    the method, in numpy: each outer step smooths the unit face normals ``normal_steps`` times
+    (each face's new normal the normalised sum of the normals of the faces sharing a vertex with
+    it, itself included, weighted by ``(cos - cos(threshold))^power`` where the cosine is at
+    least ``cos(threshold)``, else 0), then moves every vertex ``fit_steps`` times by the mean
+    over its faces of ``n_f (n_f . (centroid_f - v))``, so that the faces follow their smoothed
+    normals. Returns the vertices after each outer step (a list of ``steps`` arrays)."""
+    vertices = np.array(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    n, count_faces = len(vertices), len(faces)
+    incidence = scipy.sparse.csr_matrix((np.ones(3 * count_faces), (faces.ravel(), np.repeat(np.arange(count_faces), 3))),
+                                        shape=(n, count_faces))
+    incidence.data[:] = 1.0
+    pairs = (incidence.T @ incidence).tocoo()
+    rows, cols = pairs.row, pairs.col
+    count = np.asarray(incidence.sum(axis=1)).ravel()
+    has = (count > 0)[:, None]
+    sigma = max(0.0, float(np.cos(np.radians(threshold))))
+    out = []
+    for _ in range(steps):
+        normal = _face_normals(vertices, faces)
+        for _ in range(normal_steps):
+            cosine = np.clip(np.einsum("ij,ij->i", normal[rows], normal[cols]), 1e-4, 1.0)
+            weight = np.where(cosine >= sigma, (cosine - sigma) ** power, 0.0)
+            summed = scipy.sparse.csr_matrix((weight, (rows, cols)), shape=(count_faces, count_faces)) @ normal
+            length = np.linalg.norm(summed, axis=1)
+            normal = summed / np.where(length > 0, length, 1.0)[:, None]
+        outer = (incidence @ (normal[:, :, None] * normal[:, None, :]).reshape(count_faces, 9)).reshape(n, 3, 3)
+        for _ in range(fit_steps):
+            offset = np.einsum("ij,ij->i", normal, vertices[faces].mean(axis=1))
+            move = (incidence @ (normal * offset[:, None]) - np.einsum("ijk,ik->ij", outer, vertices))
+            vertices = vertices + np.where(has, move / np.maximum(count, 1)[:, None], 0.0)
+        out.append(vertices.copy())
+    return out
+
+
+_TWO_STEP_MADE = {}
+# Steps after which the re-weighted cotangent Laplacian's change is a template.
+RECOT_STEPS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20)
+
+
+def _cotangent_step(vertices, faces, clip):
+    if clip:
+        return smoothing.cotangent(vertices, faces)
+    # Unclipped: cot(alpha) + cot(beta) as they are; a vertex whose weights do not sum above 0
+    # stays where it is.
+    weights = smoothing._cotangent_weights.__wrapped__(vertices, faces) if hasattr(
+        smoothing._cotangent_weights, "__wrapped__") else _signed_cotangent_weights(vertices, faces)
+    degree = np.asarray(weights.sum(axis=1)).ravel()
+    good = degree > 1e-12 * np.abs(weights).sum(axis=1).A.ravel()
+    inverse = np.where(good, 1.0 / np.where(good, degree, 1.0), 0.0)
+    return (scipy.sparse.diags(inverse) @ weights + scipy.sparse.diags((~good).astype(float))).tocsr()
+
+
+def _signed_cotangent_weights(vertices, faces):
+    faces = np.asarray(faces, dtype=np.int64)
+    rows, cols, weights = [], [], []
+    for corner in range(3):
+        i, j, k = faces[:, corner], faces[:, (corner + 1) % 3], faces[:, (corner + 2) % 3]
+        a, b = vertices[i] - vertices[k], vertices[j] - vertices[k]
+        sine = np.linalg.norm(np.cross(a, b), axis=1)
+        cot = np.einsum("ij,ij->i", a, b) / np.where(sine > 0, sine, np.inf)
+        rows += [i, j]
+        cols += [j, i]
+        weights += [cot, cot]
+    n = len(vertices)
+    return scipy.sparse.csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
+def recot_changes(original, faces, lams=(1.0, 0.5), steps=RECOT_STEPS, clip=True):
+    """The changes the cotangent Laplacian makes to the original when its (clipped) cotangent
+    weights are made again from the current vertices at every step (``smoothing.cotangent``;
+    vertex moved a share ``lam`` of the way to its weighted neighbours' mean), after each step
+    count in ``steps``: a non-linear smoother, unlike the fixed-weight walks the fit holds."""
+    key = ("recot", original.shape, original[:4].tobytes(), len(faces), lams, steps, clip)
+    if key not in _TWO_STEP_MADE:
+        out = []
+        for lam in lams:
+            vertices = np.array(original, dtype=float)
+            for step in range(1, max(steps) + 1):
+                vertices = vertices + lam * (_cotangent_step(vertices, faces, clip) @ vertices - vertices)
+                if step in steps:
+                    out.append(vertices - original)
+        _TWO_STEP_MADE[key] = out
+    return _TWO_STEP_MADE[key]
+
+
+def _two_step_changes(original, faces, threshold, steps):
+    """The changes :func:`two_step` makes to the original after 1 to ``steps`` outer steps, made
+    once per original, threshold and step count in this process."""
+    key = (original.shape, original[:4].tobytes(), len(faces), threshold, steps)
+    if key not in _TWO_STEP_MADE:
+        _TWO_STEP_MADE[key] = [smoothed - original for smoothed in two_step(original, faces, threshold=threshold, steps=steps)]
+    return _TWO_STEP_MADE[key]
+
+
+def use_twostep(thresholds=(45.0, 60.0, 75.0), steps=4):
+    """Fits (on the vertices and along the rays) with the original's own two-step smoothings as
+    more templates."""
+    use_templates(lambda original, faces: [change for threshold in thresholds
+                                           for change in _two_step_changes(original, faces, threshold, steps)])
+
+
+def use_templates(changes, rays=True):
+    """Fits (on the vertices and along the rays) with ``changes(original, faces)``, a list of
+    (n, 3) changes of the original, as more templates beside the walks' powers (a fresh
+    replacement of the shipped fits each call)."""
+    smoothing._smoothing_columns = _SHIPPED[2]
+    vertex_fit, ray_fit = _SHIPPED[0], _SHIPPED[1]
+    shipped_columns = _SHIPPED[2]
+    context = {}
+    along_too = rays
+
+    def columns(walks, original, column):
+        extra = [column(change) for change in changes(original, context["faces"])]
+        return shipped_columns(walks, original, column) + extra
+
+    def on_vertices(suspect, original, faces, walks=None, step=None, **kw):
+        context["faces"] = faces
+        return vertex_fit(suspect, original, faces, walks=walks, step=step, **kw)
+
+    def along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None, fields=None, **kw):
+        def more():
+            rows, tables = fields()
+            along = smoothing._along(rays[rows], normals[rows])
+            extra = np.stack([np.einsum("ij,ij->i", change[rows], along) for change in changes(original, faces)])
+            return rows, list(tables) + [extra]
+        context["faces"] = faces
+        return ray_fit(deviation, known, original, faces, rays, normals, walks=walks, step=step,
+                       fields=more if fields is not None and along_too else fields, **kw)
+
+    smoothing._smoothing_columns = columns
+    resample.cancel_smoothing, resample.cancel_along_rays = on_vertices, along_rays
 
 
 def use_nonlazy():
@@ -140,7 +289,10 @@ def use_irls():
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--idea", choices=("none", "nonlazy", "regions", "adaptive", "irls"), default="none")
+    parser.add_argument("--idea", choices=("none", "nonlazy", "regions", "adaptive", "irls", "twostep", "recot",
+                                           "twostep+recot"), default="none")
+    parser.add_argument("--ts-thresholds", default="45,60,75", help="twostep: thresholds in degrees, comma-separated")
+    parser.add_argument("--ts-steps", type=int, default=4, help="twostep: outer steps (templates after each)")
     parser.add_argument("--window", default="32", help="adaptive: half-widths, comma-separated")
     parser.add_argument("--key", default="k")
     parser.add_argument("--mesh", default="bunny.obj")
@@ -148,24 +300,30 @@ def main(argv=None):
     parser.add_argument("--attacks", default="meshlab_laplacian:10;meshlab_laplacian:10,cotangent=false;"
                                               "meshlab_twostep:1;smooth:50")
     args = parser.parse_args(argv)
-    {"none": lambda: None, "nonlazy": use_nonlazy, "regions": use_regions, "adaptive": lambda: None, "irls": use_irls}[args.idea]()
-    windows = [int(w) for w in args.window.split(",")] if args.idea in ("adaptive", "irls") else [0]
+    {"none": lambda: None, "nonlazy": use_nonlazy, "regions": use_regions, "adaptive": lambda: None, "irls": use_irls,
+     "twostep": lambda: use_twostep(tuple(float(t) for t in args.ts_thresholds.split(",")), args.ts_steps),
+     "recot": lambda: use_templates(recot_changes),
+     "twostep+recot": lambda: use_templates(lambda o, f: recot_changes(o, f) + [
+         c for t in args.ts_thresholds.split(",") for c in _two_step_changes(o, f, float(t), args.ts_steps)])}[args.idea]()
+    # The other ideas are read with the detector's own slot weights (its default window).
+    windows = [int(w) for w in args.window.split(",")] if args.idea in ("adaptive", "irls") else [None]
     original = io.load_mesh(f"{args.mesh_dir}/{args.mesh}")
     bits = 64 if len(original.vertices) > 12_000 else 16
     marked = api.embed_within_mrms(original, args.key, 1e-4, bits=bits)
-    print(f"| idea | mesh | attack | BER | p | detected | control detected | share explained |")
-    print("|---|---|---|---:|---:|---|---|---|")
+    print(f"| idea | mesh | attack | BER | p | polarity | detected | control p | control detected | share explained |")
+    print("|---|---|---|---:|---:|---|---|---:|---|---|")
     for spec in args.attacks.split(";"):
         v, f = attacks.apply(spec, marked.vertices, original.faces, seed=0)
         cv, cf = attacks.apply(spec, original.vertices, original.faces, seed=0)
         for window in windows:  # the attack once, read with each window
-            detector = resample.DetectorOptions(noise_window=window)
+            detector = resample.DetectorOptions() if window is None else resample.DetectorOptions(noise_window=window)
             report = meshmark.detect((v, f), original, args.key, record=marked.record, detector=detector)
             control = meshmark.detect((cv, cf), original, args.key, record=marked.record, detector=detector)
             shares = ", ".join(f"{k} {v:.2f}" for k, v in (report.evidence.get("smoothing_cancelled") or {}).items())
             idea = f"{args.idea} {window}" if args.idea in ("adaptive", "irls") else args.idea
             print(f"| {idea} | {args.mesh} | `{spec}` | {report.ber:.3f} | {report.p_false_positive:.1e} | "
-                  f"{report.detected} | {control.detected} | {shares} |", flush=True)
+                  f"{report.polarity or '-'} | {report.detected} | {control.p_false_positive:.1e} | {control.detected} | {shares} |",
+                  flush=True)
 
 if __name__ == "__main__":
     main()
