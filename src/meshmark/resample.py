@@ -22,7 +22,7 @@ import numpy as np
 from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from ._threads import lower_priority, on_threads
-from .smoothing import cancel_along_rays, cancel_smoothing, lazy_walks, ray_fields
+from .smoothing import cancel_along_rays, cancel_smoothing, lazy_walks, ray_fields, remade_cotangent_changes
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -150,7 +150,8 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     # connectivity, else along the rays after resampling (shares of the change, by stage).
     cancelled = {}
     if same_connectivity and options.cancel_on_vertices:
-        fit = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces, walks=lambda: _layout_walks(layout), step=layout.first_step)
+        fit = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces, walks=lambda: _layout_walks(layout),
+                               step=layout.first_step, remade=lambda: _layout_remade(layout))
         if fit.applied:
             suspect_vertices, cancelled["vertices"] = fit.vertices, fit.explained
     smoothed = time.perf_counter()
@@ -265,6 +266,12 @@ def smoothing_fields(layout, stop=None):
 def _layout_walks(layout):
     """The layout's smoothing walks, built once whichever thread asks first (the others wait)."""
     return _made_once(layout).get("walks", lambda: _walks_of(layout))
+
+
+def _layout_remade(layout):
+    """The layout's :func:`meshmark.smoothing.remade_cotangent_changes`, made once whichever
+    thread asks first (the others wait)."""
+    return _made_once(layout).get("remade", lambda: remade_cotangent_changes(layout.vertices, layout.faces))
 
 
 def _walks_of(layout):

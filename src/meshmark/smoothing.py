@@ -15,6 +15,11 @@ each vertex weighs by the inverse of what the first fit left near it, so that wh
 outside the family moved the surface most (curved parts) does not decide the fit of the flat
 parts. It uses only the original and the suspect, never the key, so it changes no false-positive
 probability: the chips stay independent of whatever the fit leaves.
+
+The fit on the vertices also holds the changes of one non-linear smoother, the cotangent
+Laplacian whose weights are made again from the vertices at every step (as MeshLab's and most
+tools' cotangent smoothing does): on a curved scan its response departs from any power of the
+original's fixed-weight walk by more than the mark (:func:`remade_cotangent_changes`).
 """
 from __future__ import annotations
 
@@ -46,6 +51,10 @@ FIT_VERTICES = 200_000
 # its median (so that a spot the first fit met exactly gets no unbounded weight).
 REWEIGHT_STEPS = 8
 REWEIGHT_FLOOR = 0.01
+# The fit on the vertices also holds the change the cotangent Laplacian with remade weights
+# (a full step to the weighted neighbours' mean, weights unclipped) makes to the original after
+# each of these step counts.
+REMADE_STEPS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20)
 
 
 def umbrella(n, faces):
@@ -187,7 +196,7 @@ def _smoothing_columns(walks, original, column):
     return [values for columns in per_walk for values in columns]
 
 
-def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=True):
+def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=True, remade=None):
     """Take the smoothing of the original out of a suspect that shares its connectivity.
 
     Parameters
@@ -205,6 +214,10 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
     reweight : bool
         Fit a second time with each vertex weighted by the inverse of the first fit's local
         squared residual (:data:`REWEIGHT_STEPS`).
+    remade : list of (n, 3) arrays, or a callable returning it, optional
+        :func:`remade_cotangent_changes` of the original, more columns of the fit; a callable
+        is called only if the suspect looks smoothed; None makes them here (then), ``[]`` fits
+        without them.
 
     Returns
     -------
@@ -243,6 +256,9 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
     # Differences from the original are small, so float32 keeps them to ~1e-7 of their size
     # (far below the watermark) at half the memory of a million-vertex fit.
     templates = _smoothing_columns(walks, original, lambda change: change.astype(np.float32))
+    if remade is None:
+        remade = remade_cotangent_changes(original, faces)
+    templates += [change.astype(np.float32) for change in (remade() if callable(remade) else remade)]
     rows = np.arange(0, len(original), max(1, -(-len(original) // FIT_VERTICES)))
     columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis) for axis in range(3)]
     design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
@@ -262,6 +278,65 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
     coefficients, *_ = np.linalg.lstsq(design * root[:, None], target * root, rcond=None)
     residual = deviation - _vertex_change(coefficients, original, templates)
     return Cancellation(original + residual, True, 1.0 - float(np.sum(residual**2)) / total)
+
+
+def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
+    """The changes the cotangent Laplacian makes to ``vertices`` when its weights are made again
+    from the current vertices at every step: each step moves every vertex all the way to the
+    mean of its neighbours weighted by ``cot(alpha) + cot(beta)`` of the current angles
+    (negative weights kept: the operator most tools apply), one change after each step count in
+    ``steps`` (float32, as the fit holds its columns).
+
+    A vertex whose weights do not sum to a positive value (no neighbour, or obtuse angles
+    cancelling them) stays where it is for that step. The iteration stops early, keeping the
+    changes made so far, if a step leaves any non-finite coordinate or moves a vertex farther
+    than the bounding-box diagonal (degenerate triangles can make such a smoother diverge).
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> sphere = trimesh.creation.icosphere(subdivisions=2)
+    >>> bumpy = sphere.vertices * (1 + 0.05 * np.sin(5 * sphere.vertices[:, :1]))
+    >>> changes = remade_cotangent_changes(bumpy, sphere.faces)
+    >>> len(changes), changes[0].shape, bool(np.all(np.isfinite(changes[-1])))
+    (11, (162, 3), True)
+    """
+    original = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) == 0:
+        return []
+    limit = bbox_diagonal(original)
+    current, out = original, []
+    for count in range(1, max(steps) + 1):
+        weights = _signed_cotangent_weights(current, faces)
+        degree = np.asarray(weights.sum(axis=1)).ravel()
+        moves = degree > 0
+        inverse = np.where(moves, 1.0 / np.where(moves, degree, 1.0), 0.0)
+        moved = scipy.sparse.diags(inverse) @ (weights @ current) + np.where(moves, 0.0, 1.0)[:, None] * current
+        if not np.all(np.isfinite(moved)) or not np.max(np.abs(moved - original), initial=0.0) <= limit:
+            break
+        current = moved
+        if count in steps:
+            out.append((current - original).astype(np.float32))
+    return out
+
+
+def _signed_cotangent_weights(vertices, faces):
+    """``cot(alpha) + cot(beta)`` of each edge (the angles opposite it in its faces), unclipped,
+    as an (n, n) CSR matrix; a degenerate face (zero area) adds nothing."""
+    n = len(vertices)
+    points = [np.take(vertices, faces[:, corner], axis=0) for corner in range(3)]
+    rows, cols, weights = [], [], []
+    for corner in range(3):
+        i, j = faces[:, corner], faces[:, (corner + 1) % 3]
+        a, b = points[corner] - points[(corner + 2) % 3], points[(corner + 1) % 3] - points[(corner + 2) % 3]
+        sine = np.linalg.norm(np.cross(a, b), axis=1)
+        cot = np.einsum("ij,ij->i", a, b) / np.where(sine > 0, sine, np.inf)
+        keep = i != j
+        rows += [i[keep], j[keep]]
+        cols += [j[keep], i[keep]]
+        weights += [cot[keep], cot[keep]]
+    return scipy.sparse.csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
 
 def _vertex_change(coefficients, original, templates):
