@@ -198,3 +198,29 @@ def test_the_fit_along_rays_with_fields_made_ahead_is_the_fit_without(bumpy, mar
     plain = cancel_along_rays(deviation, known, vertices, faces, rays, normals, walks=walks)
     assert made.applied and plain.applied
     assert np.array_equal(made.deviation, plain.deviation) and made.explained == plain.explained
+
+
+def test_the_fit_follows_a_cotangent_laplacian_whose_weights_are_made_again_every_step(bumpy):
+    """MeshLab's cotangent Laplacian makes its weights again from the moved vertices at every
+    step; no power of the original's fixed-weight walks follows that on a curved surface (the
+    fit leaves 1e-3 of the change here), the remade smoother's own changes do (below 1e-4)."""
+    original, faces = bumpy
+    smoothed, _ = attacks.apply("meshlab_laplacian:10", original, faces, seed=0)
+    fit = cancel_smoothing(smoothed, original, faces)
+    without = cancel_smoothing(smoothed, original, faces, remade=[])
+    assert fit.applied and 1.0 - fit.explained <= 1e-4
+    left = np.sqrt(np.mean((fit.vertices - original) ** 2))
+    assert left <= 0.3 * np.sqrt(np.mean((without.vertices - original) ** 2))
+
+
+def test_remade_cotangent_changes_stop_before_a_step_that_diverges():
+    """A sliver whose obtuse angles make the signed weights cancel must not give inf or NaN
+    columns: the iteration keeps what it made before such a step."""
+    from meshmark.smoothing import remade_cotangent_changes
+
+    vertices = np.array([[0.0, 0, 0], [1, 0, 0], [0.5, 1e-9, 0], [0.5, -1, 0], [0.5, 0.5, 1]])
+    faces = np.array([[0, 1, 2], [1, 0, 3], [0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4]])
+    changes = remade_cotangent_changes(vertices, faces)
+    assert all(np.all(np.isfinite(change)) for change in changes)
+    diagonal = np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0))
+    assert all(np.max(np.abs(change)) <= diagonal for change in changes)
