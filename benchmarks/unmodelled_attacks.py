@@ -55,6 +55,9 @@ GROUPS = {
     ],
     # Issue 15's smoothing target: the MeshLab rows the detector does not model.
     "issue15": ["meshlab_laplacian:10", "meshlab_twostep:1", "meshlab_twostep:3"],
+    # The kept group's rows whose copies keep the connectivity and are fitted on the vertices (the only
+    # ones a change of the vertex fit's family can move; the other rows never reach it).
+    "kept-fitted": ["smooth:iterations=50,lam=0.03", "taubin:iterations=10"],
     # MeshLab's isotropic remeshing at 0.5 % of the diagonal: about 5 minutes per row on bunny.
     "remesh": ["remesh:0.005"],
     # What a coarser level or other sections must keep reading: the issue's targets (docs/results.md,

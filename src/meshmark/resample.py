@@ -187,7 +187,10 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     normals = layout.vertex_normals.T  # the same values, built once for readable_vertices
     fit = (cancel_along_rays(deviation, valid, layout.vertices, layout.faces, rays, normals,
                              walks=lambda: _layout_walks(layout), step=layout.first_step,
-                             fields=lambda: smoothing_fields(layout))
+                             fields=lambda: smoothing_fields(layout),
+                             # After a fit on the vertices (a smoother that kept the connectivity)
+                             # the rays read what it left with the remade smoother's columns too.
+                             remade=(lambda: _layout_remade(layout)) if "vertices" in cancelled else ())
            if options.cancel_along_rays else None)
     stop = layout.__dict__.get("_fields_stop")
     if stop is not None:  # fields made ahead for this suspect (api.detect) are needed no more

@@ -16,10 +16,11 @@ outside the family moved the surface most (curved parts) does not decide the fit
 parts. It uses only the original and the suspect, never the key, so it changes no false-positive
 probability: the chips stay independent of whatever the fit leaves.
 
-The fit on the vertices also holds the changes of one non-linear smoother, the cotangent
-Laplacian whose weights are made again from the vertices at every step (as MeshLab's and most
-tools' cotangent smoothing does): on a curved scan its response departs from any power of the
-original's fixed-weight walk by more than the mark (:func:`remade_cotangent_changes`).
+The fits also hold the changes of one non-linear smoother, the cotangent Laplacian whose weights
+are made again from the vertices at every step (as MeshLab's and most tools' cotangent smoothing
+does): on a curved scan its response departs from any power of the original's fixed-weight walk
+by more than the mark (:func:`remade_cotangent_changes`). The fit on the vertices holds them
+always, the fit along the rays after a fit on the vertices was taken out.
 """
 from __future__ import annotations
 
@@ -527,7 +528,7 @@ class RayCancellation:
 
 
 def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None, reweight=True,
-                      fields=None):
+                      fields=None, remade=()):
     """Take the smoothing of the original out of deviations measured along rays.
 
     Works for any suspect, whatever its connectivity: the fit is made on what detection
@@ -559,6 +560,11 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
         Called only if the suspect looks smoothed: ``(rows, tables)``, :func:`ray_fields` of the
         original on the sorted vertex indices ``rows`` (every ``known`` vertex among them), one
         table per walk in order, made once per original; or None to have them made here.
+    remade : list of (n, 3) arrays, or a callable returning it
+        Changes of the original whose along-ray fields are more columns of the fit (detection
+        passes :func:`remade_cotangent_changes` after a fit on the vertices took them out: what
+        that fit leaves along the rays is read better with them); a callable is called only if
+        the suspect looks smoothed. Empty by default.
 
     Returns
     -------
@@ -592,9 +598,10 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
         columns += [values for table in tables for values in table[:, position]]
     else:
         columns += _smoothing_columns(walks, original, field)
+    columns += [field(change) for change in (remade() if callable(remade) else remade)]
     design = np.stack(columns, axis=1)
     del columns, made
-    # 28 coefficients need far fewer rows than a million: fitted on an even stride of them (as
+    # 28 to 39 coefficients need far fewer rows than a million: fitted on an even stride of them (as
     # cancel_smoothing's), the fit is taken out of every row.
     stride = max(1, -(-len(measured) // FIT_VERTICES))
     coefficients, *_ = np.linalg.lstsq(design[::stride], measured[::stride], rcond=None)
