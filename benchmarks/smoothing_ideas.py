@@ -24,6 +24,11 @@ the unmarked original, attacked the same way, is the control. Ideas:
   smoothing with a thresholded angle weight, then the vertices moved to fit the normals; its
   own numpy code, not MeshLab's), after 1 to ``--ts-steps`` outer steps at each threshold of
   ``--ts-thresholds`` (degrees), as more templates beside the lazy walks' powers;
+- ``recot``: the fits also hold the changes of the cotangent Laplacian with its weights made
+  again from the moved vertices at every step (``recot_changes``: steps of 1 and 0.5, weights
+  clipped at 0 by default; the detector now ships the unclipped full-step version,
+  ``smoothing.remade_cotangent_changes``, so on today's detector this idea adds to it);
+  ``twostep+recot`` both;
 - ``adaptive``: after a smoothing fit, each slot weighted by the inverse of the local variance
   of the details over ``--window`` slots on either side (``resample.noise_weights``), since
   what the fit leaves varies strongly over the surface.
