@@ -312,9 +312,10 @@ def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
     if len(faces) == 0:
         return []
     limit = bbox_diagonal(original)
+    pattern = _EdgePattern(faces, len(original))  # the same sparsity at every step: made once
     current, out = original, []
     for count in range(1, max(steps) + 1):
-        weights = _signed_cotangent_weights(current, faces)
+        weights = pattern.matrix(_signed_cotangents(current, faces))
         degree = np.asarray(weights.sum(axis=1)).ravel()
         moves = degree > 0
         inverse = np.where(moves, 1.0 / np.where(moves, degree, 1.0), 0.0)
@@ -327,22 +328,51 @@ def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
     return out
 
 
+def _signed_cotangents(vertices, faces):
+    """``cot`` of the angle opposite each directed edge of each face, unclipped, in the order
+    :class:`_EdgePattern` lists the edges; a degenerate face (zero area) gives 0."""
+    points = [np.take(vertices, faces[:, corner], axis=0) for corner in range(3)]
+    cotangents = []
+    for corner in range(3):
+        a, b = points[corner] - points[(corner + 2) % 3], points[(corner + 1) % 3] - points[(corner + 2) % 3]
+        sine = np.linalg.norm(np.cross(a, b), axis=1)
+        cotangents.append(np.einsum("ij,ij->i", a, b) / np.where(sine > 0, sine, np.inf))
+    return cotangents
+
+
+class _EdgePattern:
+    """The (n, n) CSR pattern of a mesh's edges, each edge ``(i, j)`` of each face entered at
+    ``(i, j)`` and ``(j, i)``, and where each entry's value goes in it: a matrix of new values on
+    the same pattern is one ``np.bincount`` instead of a COO-to-CSR conversion (about 2 s a step
+    at 10^6 vertices). Entries meeting at one position are summed as scipy sums duplicates (an
+    interior edge of a manifold mesh has two, whose sum does not depend on their order)."""
+
+    def __init__(self, faces, n):
+        rows, cols, self._keep = [], [], []
+        for corner in range(3):
+            i, j = faces[:, corner], faces[:, (corner + 1) % 3]
+            keep = i != j
+            self._keep.append(keep)
+            rows += [i[keep], j[keep]]
+            cols += [j[keep], i[keep]]
+        rows, cols = np.concatenate(rows), np.concatenate(cols)
+        key = rows * n + cols
+        unique, self._position = np.unique(key, return_inverse=True)
+        self._indices = (unique % n).astype(np.int32 if n < 2**31 else np.int64)
+        self._indptr = np.concatenate([[0], np.cumsum(np.bincount(unique // n, minlength=n))]).astype(self._indices.dtype)
+        self._shape = (n, n)
+
+    def matrix(self, cotangents):
+        """The CSR matrix with ``cot`` of each face's corner at its opposite edge, both ways."""
+        values = np.concatenate([part for cot, keep in zip(cotangents, self._keep) for part in (cot[keep], cot[keep])])
+        data = np.bincount(self._position.ravel(), weights=values, minlength=len(self._indices))
+        return scipy.sparse.csr_matrix((data, self._indices, self._indptr), shape=self._shape)
+
+
 def _signed_cotangent_weights(vertices, faces):
     """``cot(alpha) + cot(beta)`` of each edge (the angles opposite it in its faces), unclipped,
     as an (n, n) CSR matrix; a degenerate face (zero area) adds nothing."""
-    n = len(vertices)
-    points = [np.take(vertices, faces[:, corner], axis=0) for corner in range(3)]
-    rows, cols, weights = [], [], []
-    for corner in range(3):
-        i, j = faces[:, corner], faces[:, (corner + 1) % 3]
-        a, b = points[corner] - points[(corner + 2) % 3], points[(corner + 1) % 3] - points[(corner + 2) % 3]
-        sine = np.linalg.norm(np.cross(a, b), axis=1)
-        cot = np.einsum("ij,ij->i", a, b) / np.where(sine > 0, sine, np.inf)
-        keep = i != j
-        rows += [i[keep], j[keep]]
-        cols += [j[keep], i[keep]]
-        weights += [cot[keep], cot[keep]]
-    return scipy.sparse.csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    return _EdgePattern(faces, len(vertices)).matrix(_signed_cotangents(vertices, faces))
 
 
 def _vertex_change(coefficients, original, templates):
