@@ -534,7 +534,11 @@ def _product_into(walk, x, out):
         out[...] = walk @ x
         return out
     out.fill(0.0)
-    _csr_matvecs(walk.shape[0], walk.shape[1], x.shape[1], walk.indptr, walk.indices, walk.data, x.ravel(), out.ravel())
+    try:
+        _csr_matvecs(walk.shape[0], walk.shape[1], x.shape[1], walk.indptr, walk.indices, walk.data, x.ravel(),
+                     out.ravel())
+    except (TypeError, ValueError):  # a private function: a scipy that changed its arguments gets `@`
+        out[...] = walk @ x
     return out
 
 
