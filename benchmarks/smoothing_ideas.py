@@ -101,27 +101,11 @@ def _cotangent_step(vertices, faces, clip):
         return smoothing.cotangent(vertices, faces)
     # Unclipped: cot(alpha) + cot(beta) as they are; a vertex whose weights do not sum above 0
     # stays where it is.
-    weights = smoothing._cotangent_weights.__wrapped__(vertices, faces) if hasattr(
-        smoothing._cotangent_weights, "__wrapped__") else _signed_cotangent_weights(vertices, faces)
+    weights = smoothing._signed_cotangent_weights(vertices, faces)
     degree = np.asarray(weights.sum(axis=1)).ravel()
     good = degree > 1e-12 * np.abs(weights).sum(axis=1).A.ravel()
     inverse = np.where(good, 1.0 / np.where(good, degree, 1.0), 0.0)
     return (scipy.sparse.diags(inverse) @ weights + scipy.sparse.diags((~good).astype(float))).tocsr()
-
-
-def _signed_cotangent_weights(vertices, faces):
-    faces = np.asarray(faces, dtype=np.int64)
-    rows, cols, weights = [], [], []
-    for corner in range(3):
-        i, j, k = faces[:, corner], faces[:, (corner + 1) % 3], faces[:, (corner + 2) % 3]
-        a, b = vertices[i] - vertices[k], vertices[j] - vertices[k]
-        sine = np.linalg.norm(np.cross(a, b), axis=1)
-        cot = np.einsum("ij,ij->i", a, b) / np.where(sine > 0, sine, np.inf)
-        rows += [i, j]
-        cols += [j, i]
-        weights += [cot, cot]
-    n = len(vertices)
-    return scipy.sparse.csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
 
 def recot_changes(original, faces, lams=(1.0, 0.5), steps=RECOT_STEPS, clip=True):

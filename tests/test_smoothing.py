@@ -231,3 +231,29 @@ def test_remade_cotangent_changes_stop_before_a_step_that_diverges():
     assert all(np.all(np.isfinite(change)) for change in changes)
     diagonal = np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0))
     assert all(np.max(np.abs(change)) <= diagonal for change in changes)
+
+
+def test_weights_on_the_edge_pattern_equal_the_matrix_built_from_its_entries(bumpy):
+    """The remade smoother sums each step's cotangents into an edge pattern made once: the same
+    CSR matrix, bit for bit, as scipy's conversion of the entries (a degenerate face's self-edge
+    left out)."""
+    import scipy.sparse
+
+    from meshmark.smoothing import _EdgePattern, _signed_cotangents
+
+    vertices, faces = bumpy
+    faces = np.vstack([faces, [[3, 3, 7]]])  # a degenerate face: no self-loop enters the matrix
+    cotangents = _signed_cotangents(vertices, faces)
+    rows, cols, values = [], [], []
+    for corner, cot in enumerate(cotangents):
+        i, j = faces[:, corner], faces[:, (corner + 1) % 3]
+        keep = i != j
+        rows += [i[keep], j[keep]]
+        cols += [j[keep], i[keep]]
+        values += [cot[keep], cot[keep]]
+    want = scipy.sparse.csr_matrix((np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))),
+                                   shape=(len(vertices),) * 2)
+    got = _EdgePattern(faces, len(vertices)).matrix(cotangents)
+    assert got.diagonal().tolist() == [0.0] * len(vertices)
+    for name in ("indptr", "indices", "data"):
+        assert np.array_equal(getattr(got, name), getattr(want, name)), name
