@@ -149,6 +149,41 @@ def test_watermark_sized_displacements_barely_disturb_the_registration(shared_me
     assert rms < 1e-5
 
 
+def _radially_marked(vertices, rng, size=1e-4):
+    outward = vertices - vertices.mean(axis=0)
+    outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+    return vertices + outward * rng.choice([-1.0, 1.0], len(vertices))[:, None] * size * _diagonal(vertices)
+
+
+def test_copy_left_in_place_keeps_exactly_its_coordinates():
+    """A marked copy nobody moved fits a similarity only as far as the mark pulls the least
+    squares: that is no better than chance, so the copy is not moved (exactly the identity)."""
+    vertices, faces = _bumpy_ellipsoid()
+    marked = _radially_marked(vertices, np.random.default_rng(5))
+    registration = register(marked, faces, vertices, faces)
+    assert np.array_equal(registration.transform.rotation, np.eye(3))
+    assert registration.transform.scale == 1.0
+    assert np.array_equal(registration.transform.translation, np.zeros(3))
+    assert np.array_equal(registration.transform.apply(marked), marked)
+
+
+@pytest.mark.parametrize("move", ["rotation", "scale", "translation"])
+def test_a_move_far_smaller_than_the_mark_is_still_undone(move):
+    """A real move of a fifth of the mark's size is far beyond chance on 2,562 pairs: it is fitted."""
+    vertices, faces = _bumpy_ellipsoid()
+    rng = np.random.default_rng(6)
+    marked = _radially_marked(vertices, rng)
+    step = 2e-5 * _diagonal(vertices)  # the mark moves vertices by 1e-4 of the diagonal
+    radius = np.linalg.norm(vertices - vertices.mean(axis=0), axis=1).max()
+    truth = {"rotation": Similarity(_rotation([1.0, 2.0, 3.0], np.degrees(step / radius)), 1.0, np.zeros(3)),
+             "scale": Similarity(np.eye(3), 1.0 + step / radius, np.zeros(3)),
+             "translation": Similarity(np.eye(3), 1.0, np.array([step, 0.0, 0.0]))}[move]
+    registration = register(truth.apply(marked), faces, vertices, faces)
+    assert registration.transform.scale != 1.0 or registration.transform.angle_degrees > 0
+    left = np.linalg.norm(registration.transform.apply(truth.apply(marked)) - marked, axis=1).max()
+    assert left < 0.2 * step
+
+
 # --------------------------------------------------------------------------- attacked copies
 
 
