@@ -161,8 +161,8 @@ def use_templates(changes, rays=True):
         return vertex_fit(suspect, original, faces, walks=walks, step=step, **kw)
 
     def along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None, fields=None, **kw):
-        def more():
-            rows, tables = fields()
+        def more(depth=None):
+            rows, tables = fields(depth)
             along = smoothing._along(rays[rows], normals[rows])
             extra = np.stack([np.einsum("ij,ij->i", change[rows], along) for change in changes(original, faces)])
             return rows, list(tables) + [extra]

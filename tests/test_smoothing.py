@@ -182,6 +182,65 @@ def test_ray_fields_are_the_fields_of_the_smoothings_and_go_on_after_a_stop(bump
     assert np.array_equal(ray_fields(walks, vertices, rays, normals, rows, progress=progress), expected)  # kept
 
 
+def test_ray_fields_made_to_a_depth_go_on_deeper_from_where_they_got(bumpy):
+    from meshmark.smoothing import POWERS, _along, _smoothings, depth_count, lazy_walks, ray_fields
+
+    vertices, faces = bumpy
+    walks = lazy_walks(vertices, faces)
+    rays = vertices / np.linalg.norm(vertices, axis=1)[:, None]
+    normals = rays + 0.1 * np.sin(vertices)
+    rows = np.arange(0, len(vertices), 2)
+    along = _along(rays[rows], normals[rows])
+    expected = np.array([np.einsum("ij,ij->i", change[rows], along) for change in _smoothings(walks, vertices)])
+    per_walk = len(POWERS)
+    progress = {}
+    shallow = depth_count(16)
+    made = ray_fields(walks, vertices, rays, normals, rows, progress=progress, depth=shallow)
+    assert np.array_equal(made, np.concatenate([expected[:shallow], expected[per_walk:per_walk + shallow]]))
+    assert progress[0][1] == 16 and progress[1][1] == 16  # each walk's state kept at the power reached
+    deeper = ray_fields(walks, vertices, rays, normals, rows, progress=progress, which=[1], depth=depth_count(32))
+    assert np.array_equal(deeper, expected[per_walk:per_walk + depth_count(32)]) and progress[1][1] == 32
+    assert np.array_equal(ray_fields(walks, vertices, rays, normals, rows, progress=progress), expected)
+    assert 0 not in progress and 1 not in progress  # nothing of the walks kept once their tables are made
+
+
+def test_the_fit_along_rays_goes_only_as_deep_as_the_change_asks(bumpy):
+    from meshmark import smoothing
+    from meshmark.smoothing import _along, lazy_walks
+
+    vertices, faces = bumpy
+    rng = np.random.default_rng(2)
+    rays = vertices / np.linalg.norm(vertices, axis=1)[:, None]
+    normals = rays + 0.05 * rng.standard_normal(vertices.shape)
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    walks = lazy_walks(vertices, faces)
+    asked = []
+    shipped = smoothing.ray_fields
+
+    def counting(*args, depth=None, **kwargs):
+        asked.append(depth)
+        return shipped(*args, depth=depth, **kwargs)
+
+    def deviation_of(steps):
+        smoothed = vertices.copy()
+        for _ in range(steps):
+            smoothed = walks[0] @ smoothed
+        change = np.einsum("ij,ij->i", smoothed - vertices, _along(rays, normals))
+        return change + 1e-3 * np.std(change) * rng.standard_normal(len(change))  # and a mark
+
+    known = np.ones(len(vertices), dtype=bool)
+    try:
+        smoothing.ray_fields = counting
+        light = smoothing.cancel_along_rays(deviation_of(2), known, vertices, faces, rays, normals, walks=walks)
+        light_depths, asked[:] = set(asked), []
+        deep = smoothing.cancel_along_rays(deviation_of(40), known, vertices, faces, rays, normals, walks=walks)
+        deep_depths = set(asked)
+    finally:
+        smoothing.ray_fields = shipped
+    assert light.applied and light.explained > 0.99 and light_depths == {smoothing.depth_count(16)}
+    assert deep.applied and deep.explained > 0.99 and max(deep_depths) > smoothing.depth_count(16)
+
+
 def test_the_fit_along_rays_with_fields_made_ahead_is_the_fit_without(bumpy, marked):
     from meshmark.smoothing import _along, lazy_walks, ray_fields
 
@@ -201,7 +260,7 @@ def test_the_fit_along_rays_with_fields_made_ahead_is_the_fit_without(bumpy, mar
     walks = lazy_walks(vertices, faces)
     table = ray_fields(walks, vertices, rays, normals, rows)
     made = cancel_along_rays(deviation, known, vertices, faces, rays, normals, walks=walks,
-                             fields=lambda: (rows, [table[:12], table[12:]]))
+                             fields=lambda depth=None: (rows, [table[:12][:depth], table[12:][:depth]]))
     plain = cancel_along_rays(deviation, known, vertices, faces, rays, normals, walks=walks)
     assert made.applied and plain.applied
     assert np.array_equal(made.deviation, plain.deviation) and made.explained == plain.explained

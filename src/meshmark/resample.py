@@ -22,8 +22,9 @@ import numpy as np
 from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from ._threads import lower_priority, on_threads
-from .smoothing import (cancel_along_rays, cancel_smoothing, fields_context, lazy_walks, ray_fields,
-                        remade_cotangent_changes)
+from . import smoothing as _smoothing
+from .smoothing import (RAY_DEPTHS, cancel_along_rays, cancel_smoothing, depth_count, fields_context, lazy_walks,
+                        ray_fields, remade_cotangent_changes)
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -188,10 +189,13 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     normals = layout.vertex_normals.T  # the same values, built once for readable_vertices
     fit = (cancel_along_rays(deviation, valid, layout.vertices, layout.faces, rays, normals,
                              walks=lambda: _layout_walks(layout), step=layout.first_step,
-                             fields=lambda: smoothing_fields(layout),
+                             fields=lambda depth=None: smoothing_fields(layout, depth=depth),
                              # After a fit on the vertices (a smoother that kept the connectivity)
                              # the rays read what it left with the remade smoother's columns too.
-                             remade=(lambda: _layout_remade(layout)) if "vertices" in cancelled else ())
+                             remade=(lambda: _layout_remade(layout)) if "vertices" in cancelled else (),
+                             # A copy the vertex fit found smoothed gets every power at once; one of
+                             # another connectivity only as deep as its change asks.
+                             depths=(_smoothing.POWERS[-1],) if "vertices" in cancelled else RAY_DEPTHS)
            if options.cancel_along_rays else None)
     stop = layout.__dict__.get("_fields_stop")
     if stop is not None:  # fields made ahead for this suspect (api.detect) are needed no more
@@ -224,13 +228,15 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     )
 
 
-def smoothing_fields(layout, stop=None):
+def smoothing_fields(layout, stop=None, depth=None):
     """:func:`meshmark.smoothing.ray_fields` of the layout's original on its readable vertices, as
-    ``(rows, tables)`` (one table per walk) for ``cancel_along_rays``, made once per layout.
+    ``(rows, tables)`` (one table per walk, of its first ``depth`` powers, all by default) for
+    ``cancel_along_rays``, made once per layout (a deeper call goes on from a shallower one).
 
     Detection may make them ahead (``stop`` given), at a low priority, on the thread that
     prepared the layout, while it registers and resamples a suspect of another connectivity;
-    ``stop``, once set, ends that early and None is returned. Made ahead, the walks' products go
+    ``stop``, once set, ends that early and None is returned; made ahead, only the first of the
+    fit's depths is made (``smoothing.RAY_DEPTHS``: more only if the fit asks). Made ahead, the walks' products go
     in turn, so a resampling that needs the tables before they are made finds every walk equally
     far: it stops that thread, does not wait for it (a thread of low priority may be slow to
     end), and goes on from where it got, each walk's table on a core of its own. The walks are
@@ -253,9 +259,12 @@ def smoothing_fields(layout, stop=None):
     progress = once.get("progress", dict)
     fields_context(layout.vertices, layout.rays, normals, rows, progress)
 
+    if stop is not None:  # in case: the fit's first depth
+        depth = depth_count(RAY_DEPTHS[0])
+
     def tables(which=None):
         return ray_fields(walks, layout.vertices, layout.rays, normals, rows, stop=stop, progress=progress,
-                          which=which)
+                          which=which, depth=depth)
 
     if stop is not None:
         made = tables()

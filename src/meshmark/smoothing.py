@@ -52,6 +52,12 @@ MIN_EXPLAINED = 0.1
 ROUNDING = 1e-12
 # The least-squares fit needs no more rows than this many vertices (a deterministic stride).
 FIT_VERTICES = 200_000
+# The fit along the rays first takes the walks' powers up to the first of these depths, and goes to
+# the next one only while the powers the last one added cut the first fit's residual (on its
+# stride of rows) by at least DEPTH_GAIN of it: a copy whose change only a deep smoothing explains
+# gets every power, a lightly smoothed or simplified one stops early (a quarter of the products).
+RAY_DEPTHS = (16, 32, 64)
+DEPTH_GAIN = 1e-3
 # The fit is made a second time with each row weighted by the inverse of the first fit's local
 # squared residual: its mean over this many steps of the lazy uniform walk, plus this share of
 # its median (so that a spot the first fit met exactly gets no unbounded weight).
@@ -452,7 +458,12 @@ def _smoothings(walks, original):
             yield smoothed - original
 
 
-def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, which=None):
+def depth_count(power):
+    """How many of :data:`POWERS` are at most ``power`` (the ``depth`` of :func:`ray_fields`)."""
+    return sum(1 for each in POWERS if each <= power)
+
+
+def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, which=None, depth=None):
     """The smoothing columns of :func:`cancel_along_rays` on the vertices ``rows`` (indices; the
     ones whose deviation may be measured), all of them depending on the original alone: row k of
     the ``(len(walks) * len(POWERS), len(rows))`` result is the change of the distance along each
@@ -467,8 +478,12 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, w
     ``progress`` (a dict), when given, keeps what is made as it is made (the locality order made
     once for all walks, each walk's state by its index, each table once made), and a call given
     the same dict goes on from there: other threads can take over work that was stopped, one walk
-    each (``which``: the indices of the walks whose tables are wanted, every walk by default)."""
+    each (``which``: the indices of the walks whose tables are wanted, every walk by default).
+    ``depth`` (a count of :data:`POWERS`, all by default) makes only the table rows of the first
+    ``depth`` powers: with ``progress`` given, the walks' states are kept there, and a deeper call
+    goes on from them."""
     progress = {} if progress is None else progress
+    depth = len(POWERS) if depth is None else min(int(depth), len(POWERS))
     order, rank, start, along, wanted = fields_context(original, rays, normals, rows, progress)
     which = range(len(walks)) if which is None else which
 
@@ -490,6 +505,9 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, w
             if stop is not None:  # the walk's copy in locality order is not made again by whoever goes on
                 progress[k] = state
         ordered, power, smoothed, done, table = state
+        if done >= depth:  # as deep as asked (made by an earlier call)
+            states[k] = state
+            return True
         if power < POWERS[done]:
             if stop is None:
                 spare = spares.setdefault(k, (np.empty_like(start), np.empty_like(start)))
@@ -506,9 +524,10 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, w
             states[k] = (ordered, power, smoothed, done, table)
             if stop is not None:
                 progress[k] = states[k]
-            return False
+            return done >= depth
         progress[("table", k)] = table  # kept before the state goes, so a reader finds one of them
         progress.pop(k, None)  # the walk's copy and its last power are not kept
+        states.pop(k, None)
         return True
 
     pending = [k for k in which if ("table", k) not in progress]
@@ -521,7 +540,9 @@ def ray_fields(walks, original, rays, normals, rows, stop=None, progress=None, w
                 return None
             if finished:
                 pending.remove(k)
-    made = [progress[("table", k)] for k in which]
+    # Walks made only part of the way: their states kept, for a deeper call to go on from.
+    progress.update(states)
+    made = [progress[("table", k)][:depth] if ("table", k) in progress else progress[k][4][:depth] for k in which]
     return made[0] if len(made) == 1 else np.concatenate(made) if made else np.zeros((0, len(wanted)))
 
 
@@ -613,7 +634,7 @@ class RayCancellation:
 
 
 def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=None, step=None, reweight=True,
-                      fields=None, remade=()):
+                      fields=None, remade=(), depths=RAY_DEPTHS):
     """Take the smoothing of the original out of deviations measured along rays.
 
     Works for any suspect, whatever its connectivity: the fit is made on what detection
@@ -650,6 +671,11 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
         passes :func:`remade_cotangent_changes` after a fit on the vertices took them out: what
         that fit leaves along the rays is read better with them); a callable is called only if
         the suspect looks smoothed. Empty by default.
+    depths : tuple of int
+        The largest power of the walks the fit takes, shallowest first: it goes from one to the
+        next only while the powers the last one added cut its first fit's residual by
+        :data:`DEPTH_GAIN` of it (the first one tested against the powers up to half of it);
+        ``(POWERS[-1],)`` takes every power at once.
 
     Returns
     -------
@@ -673,30 +699,66 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
     def field(displacement):
         return np.einsum("ij,ij->i", displacement[known], along)
 
-    made = fields() if fields is not None else None
     walks = _walks(walks, original, faces)
+    if fields is None:  # the tables made here, one walk on each core, deeper as the fit asks
+        rows, local = np.flatnonzero(known), {}
+        fields_context(original, rays, normals, rows, local)
+
+        def fields(depth=None):
+            return rows, on_threads([lambda k=k: ray_fields(walks, original, rays, normals, rows, progress=local,
+                                                            which=[k], depth=depth) for k in range(len(walks))])
+
     scale = np.einsum("ij,ij->i", original[known] - original[known].mean(axis=0), along)
-    if made is not None:
-        rows, tables = made
+    extra = [field(change) for change in (remade() if callable(remade) else remade)]
+    # 28 to 39 coefficients need far fewer rows than a million: fitted on an even stride of them (as
+    # cancel_smoothing's), the fit is taken out of every row.
+    stride = max(1, -(-len(measured) // FIT_VERTICES))
+    sample = measured[::stride]
+
+    def design_of(depth):
+        """The design with each walk's first ``depth`` powers (the scale and translation first, the
+        remade smoother's fields last), filled block by block: the values stacking the columns
+        gives, in a third of its time; and how many columns each table gave."""
+        rows, tables = fields(depth)
         position = np.searchsorted(rows, np.flatnonzero(known))
-        # Filled block by block: the values stacking the columns gives, in a third of its time.
-        design = np.empty((len(position), 4 + sum(len(table) for table in tables)))
+        design = np.empty((len(position), 4 + sum(len(table) for table in tables) + len(extra)))
         design[:, 0], design[:, 1:4] = scale, along  # scale, translation
         start = 4
         for table in tables:
             design[:, start : start + len(table)] = table[:, position].T
             start += len(table)
-    else:
-        design = np.stack([scale] + [along[:, axis] for axis in range(3)] + _smoothing_columns(walks, original, field),
-                          axis=1)
-    extra = [field(change) for change in (remade() if callable(remade) else remade)]
-    if extra:  # the remade smoother's fields after the walks'
-        design = np.column_stack([design] + extra)
-    del made, extra
-    # 28 to 39 coefficients need far fewer rows than a million: fitted on an even stride of them (as
-    # cancel_smoothing's), the fit is taken out of every row.
-    stride = max(1, -(-len(measured) // FIT_VERTICES))
-    coefficients, *_ = np.linalg.lstsq(design[::stride], measured[::stride], rcond=None)
+        for column in extra:
+            design[:, start] = column
+            start += 1
+        return design, [len(table) for table in tables]
+
+    def first_fit(rows_of_design):
+        coefficients, *_ = np.linalg.lstsq(rows_of_design, sample, rcond=None)
+        left = sample - rows_of_design @ coefficients
+        return coefficients, float(left @ left)
+
+    # As deep as the change asks (RAY_DEPTHS): the first depth is tested against the powers up to
+    # half of it, each next one against the one before.
+    counts = [depth_count(depth) for depth in depths]
+    previous = None
+    for number, count in enumerate(counts):
+        design, lengths = design_of(count)
+        coefficients, left = first_fit(design[::stride])
+        if number == len(counts) - 1:
+            break
+        if previous is None:
+            half = depth_count(depths[0] // 2)
+            keep, start = list(range(4)), 4
+            for k, length in enumerate(lengths):
+                keep += list(range(start, start + (min(half, length) if k < len(walks) else length)))
+                start += length
+            keep += list(range(start, design.shape[1]))
+            previous = first_fit(design[::stride][:, keep])[1]
+        # (A fit already at the level of rounding goes no deeper for gains in the rounding.)
+        if not previous - left >= DEPTH_GAIN * max(previous, 1e-9 * float(sample @ sample)):
+            break
+        previous = left
+    del extra
     residual = measured - design @ coefficients
     explained = 1.0 - float(residual @ residual) / total
     if explained < MIN_EXPLAINED:
