@@ -42,6 +42,11 @@ MAX_CONDITION = 4.0
 # unless an affine fit from its pose is already this many times better.
 POOR_FIT = 2e-3
 CLEAR = 10.0
+# The refinement from the similarity's own pose stops after its coarse iterations (on a tenth of
+# the points) when they fit those points less than this many times better than the similarity
+# does: the fine iterations only polish a converged fit, and no polish takes it the rest of the way
+# to GAIN (a map that is not a similarity fits many times better already there).
+EARLY_GAIN = GAIN ** 0.5
 _ITERATIONS = 100
 _TOLERANCE = 1e-10
 _MAX_STEP = 0.2  # largest linear change per ICP step (Frobenius norm)
@@ -129,7 +134,7 @@ def fit_affine(suspect_vertices, suspect_faces, original_vertices, original_face
     fine = suspect[_subsample(len(suspect), _FINE_POINTS, rng)]
     radius = _radius(fine)
     base = _score(target, fine, start, radius)
-    candidates = [_refine(target, fine, start)]
+    candidates = [_refine(target, fine, start, against=start)]
     scores = [_score(target, fine, candidates[0], radius) if _well_conditioned(candidates[0]) else np.inf]
     # A poor similarity gets the whitened starts, unless the refined one already fits CLEAR
     # times better (a small affine map, found from the similarity's pose).
@@ -242,16 +247,20 @@ def _power(covariance, exponent):
     return (vectors * values**exponent) @ vectors.T
 
 
-def _refine(target, points, start):
+def _refine(target, points, start, against=None):
     """Trimmed point-to-plane ICP over general affine maps from ``start``, then, when the suspect's
-    vertices sit on the original's, least-squares fits on nearest-vertex pairs."""
+    vertices sit on the original's, least-squares fits on nearest-vertex pairs. With ``against``
+    (the similarity, as an Affine), the iterations on all the points are left out when those on a
+    tenth of them fit those points less than ``EARLY_GAIN`` times better than it (the map would
+    not be chosen)."""
     current = start
     # Most iterations on a tenth of the points, the last ones on all of them.
     # (far points are not searched for: a bounded query is much cheaper than a long one).
     coarse = points[:: max(1, len(points) // 2_000)]
     bound = _SEARCH_BOUND * _radius(target.vertices)
-    for subset, iterations in ((coarse, _ITERATIONS), (points, 20)):
-        current = _icp(target, subset, current, iterations, bound)
+    current = _icp(target, coarse, current, _ITERATIONS, bound)
+    if against is None or not _score(target, coarse, current, 1.0) * EARLY_GAIN > _score(target, coarse, against, 1.0):
+        current = _icp(target, points, current, 20, bound)
     return _pairs_finish(target, points, current)
 
 
