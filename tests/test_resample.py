@@ -214,27 +214,14 @@ def test_parts_made_once_are_waited_for_taken_over_and_made_again_when_stopped()
     ahead.join()
     assert made == [1, 3, 6]
     # Waited for a while: a maker done within it gives its value, a slower one is made beside.
-    started, release = threading.Event(), threading.Event()
-
-    def held(value):
-        def make():
-            made.append(value)
-            started.set()
-            release.wait()
-            return value
-        return make
-
-    ahead = threading.Thread(target=lambda: once.get("d", held(7)))
+    ahead = threading.Thread(target=lambda: once.get("d", slow(7, 0.1)))
     ahead.start()
-    started.wait()
-    threading.Timer(0.05, release.set).start()
-    assert once.get("d", slow(8, 0.0), wait=60.0) == 7
+    time.sleep(0.02)
+    assert once.get("d", slow(8, 0.0), wait=5.0) == 7
     ahead.join()
-    started.clear(), release.clear()
-    ahead = threading.Thread(target=lambda: once.get("e", held(9)))
+    ahead = threading.Thread(target=lambda: once.get("e", slow(9, 0.5)))
     ahead.start()
-    started.wait()
+    time.sleep(0.02)
     assert once.get("e", slow(10, 0.0), wait=0.05) == 10  # made here, kept
-    release.set()
     ahead.join()
     assert once.get("e", slow(11)) == 10 and made == [1, 3, 6, 7, 9, 10]
