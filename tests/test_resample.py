@@ -213,15 +213,3 @@ def test_parts_made_once_are_waited_for_taken_over_and_made_again_when_stopped()
     assert once.get("c", slow(6, 0.0)) == 6  # its maker stopped: made here
     ahead.join()
     assert made == [1, 3, 6]
-    # Waited for a while: a maker done within it gives its value, a slower one is made beside.
-    ahead = threading.Thread(target=lambda: once.get("d", slow(7, 0.1)))
-    ahead.start()
-    time.sleep(0.02)
-    assert once.get("d", slow(8, 0.0), wait=5.0) == 7
-    ahead.join()
-    ahead = threading.Thread(target=lambda: once.get("e", slow(9, 0.5)))
-    ahead.start()
-    time.sleep(0.02)
-    assert once.get("e", slow(10, 0.0), wait=0.05) == 10  # made here, kept
-    ahead.join()
-    assert once.get("e", slow(11)) == 10 and made == [1, 3, 6, 7, 9, 10]

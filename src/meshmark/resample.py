@@ -37,9 +37,6 @@ OUTLIER_FACTOR = 10.0
 ROUNDING = 1e-12
 _FACE_CHUNK = 8_192
 _FIELDS_GUARD = threading.Lock()  # makes each layout's _Once once
-# Seconds a resampling waits for the smoothing walks that are being made ahead before it makes them
-# itself (about what their build on a free core takes at 10^6 vertices).
-WALKS_PATIENCE = 3.0
 
 
 @dataclass(frozen=True)
@@ -254,17 +251,13 @@ def smoothing_fields(layout, stop=None, depth=None):
         if ahead is not None:
             ahead.set()
     once = _made_once(layout)
-    # The thread making ahead waits for the resampling; the resampling waits a while for the walks
-    # being made ahead (on a free core they are done soon after), then makes them itself (a thread
-    # of low priority on a busy machine may be slow to get there).
-    walks = once.get("walks", lambda: _walks_of(layout), wait=True if stop is not None else WALKS_PATIENCE)
+    waits = stop is not None  # the thread making ahead waits for the resampling, not the other way
+    walks = once.get("walks", lambda: _walks_of(layout), wait=waits)
     rows = np.flatnonzero(readable_vertices(layout))
     normals = layout.vertex_normals.T
     # Shared by every thread that makes part of the tables: the locality order made once.
     progress = once.get("progress", dict)
-    # (made once: a resampling that finds it being made ahead waits for it, as for the walks)
-    once.get("context", lambda: fields_context(layout.vertices, layout.rays, normals, rows, progress),
-             wait=True if stop is not None else WALKS_PATIENCE)
+    fields_context(layout.vertices, layout.rays, normals, rows, progress)
 
     if stop is not None:  # in case: the fit's first depth
         depth = depth_count(RAY_DEPTHS[0])
@@ -304,8 +297,7 @@ def _made_once(layout):
 
 class _Once:
     """Values made once, by the first thread to ask for each; the others asking meanwhile wait
-    for it, or (``wait=False``) make it as well, the first one made being kept (``wait`` a number:
-    after waiting that many seconds). A maker that
+    for it, or (``wait=False``) make it as well, the first one made being kept. A maker that
     gives None (stopped) leaves the value to the next one to ask."""
 
     def __init__(self):
@@ -324,13 +316,11 @@ class _Once:
                 else:
                     mine = False
             done, box = entry
-            if not mine and wait is not False:
-                finished = done.wait(None if wait is True else wait)
+            if not mine and wait:
+                done.wait()
                 if box[0] is not None:
                     return box[0]
-                if finished:
-                    continue  # its maker stopped or failed: asked again, so made here
-                wait = False  # waited long enough: made here as well
+                continue  # its maker stopped or failed: asked again, so made here
             value = None
             try:
                 value = make()
