@@ -61,6 +61,13 @@ REWEIGHT_FLOOR = 0.01
 # (a full step to the weighted neighbours' mean, weights unclipped) makes to the original after
 # each of these step counts.
 REMADE_STEPS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20)
+# The fit on the vertices also holds the changes of the two-step smoother (normal smoothing over a
+# one-sided, storage-order neighbourhood, then a vertex fit; :func:`two_step_smoothing`) after
+# each of these outer step counts, at this threshold (degrees) and these inner step counts.
+TWO_STEP_STEPS = (1, 2, 3, 4)
+TWO_STEP_THRESHOLD = 60.0
+TWO_STEP_NORMAL_STEPS = 20
+TWO_STEP_FIT_STEPS = 20
 
 
 def umbrella(n, faces):
@@ -320,6 +327,158 @@ def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
         if count in steps:
             out.append((current - original).astype(np.float32))
     return out
+
+
+def two_step_changes(vertices, faces, steps=TWO_STEP_STEPS, threshold=TWO_STEP_THRESHOLD,
+                     normal_steps=TWO_STEP_NORMAL_STEPS, fit_steps=TWO_STEP_FIT_STEPS):
+    """The changes the two-step smoother (:func:`two_step_smoothing`) makes to ``vertices``, one
+    after each outer step count in ``steps`` (float32, as the fit holds its columns).
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> sphere = trimesh.creation.icosphere(subdivisions=2)
+    >>> bumpy = sphere.vertices * (1 + 0.05 * np.sin(5 * sphere.vertices[:, :1]))
+    >>> changes = two_step_changes(bumpy, sphere.faces)
+    >>> len(changes), changes[0].shape, changes[0].dtype
+    (4, (162, 3), dtype('float32'))
+    """
+    original = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) == 0:
+        return []
+    out = []
+    smoother = _TwoStep(faces, len(original), threshold)
+    current = original
+    for count in range(1, max(steps) + 1):
+        current = smoother.step(current, normal_steps, fit_steps)
+        if not np.all(np.isfinite(current)):
+            break
+        if count in steps:
+            out.append((current - original).astype(np.float32))
+    return out
+
+
+def two_step_smoothing(vertices, faces, steps=1, threshold=TWO_STEP_THRESHOLD, normal_steps=TWO_STEP_NORMAL_STEPS,
+                       fit_steps=TWO_STEP_FIT_STEPS):
+    """Feature-preserving two-step smoothing (Taubin 2001; Belyaev and Ohtake 2003): the face
+    normals are smoothed, then the vertices are moved so that the faces follow them.
+
+    Each of ``steps`` outer steps takes the unit normals of the current faces and smooths them
+    ``normal_steps`` times, each time all at once from the previous ones: the new normal of face
+    ``f`` is the normalised sum of the normals ``n_g`` of the faces ``g`` that share a vertex with
+    ``f`` *and come at or before it in the storage order* (``g <= f``; ``f`` itself included),
+    weighted by ``max(n_f . n_g - s, 0)^2`` with ``s = max(cos(threshold), 0)`` (normals farther
+    apart than ``threshold`` degrees are not averaged, so creases are kept). Then ``fit_steps``
+    times every vertex ``p`` moves, all at once, by the mean over its faces (one term per corner)
+    of ``n_f (n_f . (c_f - p))``, ``c_f`` the face's current centroid: towards the planes through
+    the centroids that the smoothed normals span.
+
+    The one-sided neighbourhood makes the result depend on the order of the faces (by about the
+    size of the change itself on a scan), not on the order of the vertices nor on the order of
+    the corners within a face. A face of zero area has no normal: it adds nothing and gets none.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float array
+    faces : (m, 3) int array
+    steps, normal_steps, fit_steps : int
+        Outer steps, normal smoothings and vertex fits per outer step.
+    threshold : float
+        Degrees.
+
+    Returns
+    -------
+    (n, 3) float array
+        The smoothed vertices (unreferenced vertices unchanged).
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> sphere = trimesh.creation.icosphere(subdivisions=2)
+    >>> noisy = sphere.vertices * (1 + 0.01 * np.random.default_rng(0).normal(size=(162, 1)))
+    >>> def roughness(v):
+    ...     return float(np.std(np.linalg.norm(v, axis=1)))
+    >>> roughness(two_step_smoothing(noisy, sphere.faces)) < 0.5 * roughness(noisy)
+    True
+    """
+    current = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) == 0:
+        return current.copy()
+    smoother = _TwoStep(faces, len(current), threshold)
+    for _ in range(steps):
+        current = smoother.step(current, normal_steps, fit_steps)
+    return current
+
+
+class _TwoStep:
+    """What :func:`two_step_smoothing` needs of the connectivity, made once: the (m, m) CSR pattern of
+    each face's one-sided neighbourhood (faces sharing a vertex with it, at or before it in storage
+    order), the (n, m) vertex-face incidence (one entry per corner, repeated corners summed) and
+    each vertex's corner count."""
+
+    # Neighbour pairs whose weights are made at a time (bounds the gathered normals' memory).
+    CHUNK = 1 << 21
+
+    def __init__(self, faces, n, threshold):
+        m = len(faces)
+        index = np.int32 if max(n, m) < 2**31 else np.int64
+        incidence = scipy.sparse.csr_matrix(
+            (np.ones(3 * m), faces.ravel().astype(index), np.arange(0, 3 * m + 1, 3, dtype=index)), shape=(m, n))
+        self._incidence = incidence.T.tocsr()  # vertex by face, corners of one face summed
+        self._incidence.sum_duplicates()
+        self._count = np.asarray(self._incidence.sum(axis=1)).ravel()
+        shared = (incidence @ self._incidence).tocsr()  # face by face: the vertices they share
+        lower = scipy.sparse.tril(shared, format="csr")
+        lower.sort_indices()
+        self._indptr, self._indices = lower.indptr, lower.indices
+        self._rows = np.repeat(np.arange(m, dtype=index), np.diff(lower.indptr))
+        self._faces = faces
+        self._shape = (m, m)
+        self._sigma = max(0.0, float(np.cos(np.radians(threshold))))
+
+    def normals(self, vertices):
+        points = [np.take(vertices, self._faces[:, corner], axis=0) for corner in range(3)]
+        return _unit_rows(np.cross(points[1] - points[0], points[2] - points[0])), points
+
+    def smooth(self, normals):
+        weights = np.empty(len(self._indices))
+        for start in range(0, len(weights), self.CHUNK):
+            rows, cols = self._rows[start : start + self.CHUNK], self._indices[start : start + self.CHUNK]
+            cosine = np.einsum("ij,ij->i", np.take(normals, rows, axis=0), np.take(normals, cols, axis=0))
+            weights[start : start + len(rows)] = np.square(np.maximum(cosine - self._sigma, 0.0))
+        matrix = scipy.sparse.csr_matrix((weights, self._indices, self._indptr), shape=self._shape)
+        return _unit_rows(matrix @ normals)
+
+    def fit(self, vertices, normals, points=None):
+        if points is None:
+            points = [np.take(vertices, self._faces[:, corner], axis=0) for corner in range(3)]
+        centroid = (points[0] + points[1] + points[2]) / 3.0
+        x, y, z = normals.T
+        per_face = np.column_stack([normals * np.einsum("ij,ij->i", normals, centroid)[:, None],
+                                    x * x, y * y, z * z, x * y, x * z, y * z])
+        summed = self._incidence @ per_face
+        xx, yy, zz, xy, xz, yz = summed[:, 3:].T
+        px, py, pz = vertices.T
+        pull = summed[:, :3] - np.column_stack([xx * px + xy * py + xz * pz, xy * px + yy * py + yz * pz,
+                                                xz * px + yz * py + zz * pz])
+        has = self._count > 0
+        return vertices + np.where(has, 1.0 / np.where(has, self._count, 1.0), 0.0)[:, None] * pull
+
+    def step(self, vertices, normal_steps, fit_steps):
+        normals, points = self.normals(vertices)
+        for _ in range(normal_steps):
+            normals = self.smooth(normals)
+        for k in range(fit_steps):
+            vertices = self.fit(vertices, normals, points if k == 0 else None)
+        return vertices
+
+
+def _unit_rows(vectors):
+    """Each row divided by its length; rows of length 0 stay 0."""
+    length = np.sqrt(np.einsum("ij,ij->i", vectors, vectors))
+    return vectors / np.where(length > 0, length, np.inf)[:, None]
 
 
 def _signed_cotangents(vertices, faces):
