@@ -11,6 +11,8 @@ The mesh is marked at MRMS 1e-4 (additive, 64 bits above 12,000 vertices, else 1
 the vertex fit's family set by the variant:
 
 - ``walks``: the lazy walks' powers only (the detector before ``remade_cotangent_changes``);
+- ``cotangent``: the walks and the remade cotangent columns (the detector before
+  ``two_step_changes``);
 - ``shipped``: the detector as it is;
 - ``twostep``: shipped, plus the changes of the detector's own normal-based two-step smoother
   (``smoothing_ideas.two_step``, thresholds 45, 60, 75 degrees, 1 to 4 outer steps; on the
@@ -72,6 +74,8 @@ def main(argv=None):
         for variant in args.variants.split(";"):
             resample.cancel_smoothing, resample.cancel_along_rays, smoothing._smoothing_columns = smoothing_ideas._SHIPPED
             resample._layout_remade = (lambda layout: []) if variant == "walks" else shipped_remade
+            if variant == "cotangent":
+                resample._layout_remade = lambda layout: smoothing.remade_cotangent_changes(layout.vertices, layout.faces)
             if variant == "twostep":
                 smoothing_ideas.use_twostep()
             elif variant == "oracle":

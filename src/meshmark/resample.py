@@ -22,8 +22,7 @@ import numpy as np
 from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from ._threads import lower_priority, on_threads
-from .smoothing import (cancel_along_rays, cancel_smoothing, fields_context, lazy_walks, ray_fields,
-                        remade_cotangent_changes)
+from .smoothing import cancel_along_rays, cancel_smoothing, fields_context, lazy_walks, nonlinear_changes, ray_fields
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -271,7 +270,7 @@ def _layout_walks(layout):
 def _layout_remade(layout):
     """The layout's :func:`meshmark.smoothing.remade_cotangent_changes`, made once whichever
     thread asks first (the others wait)."""
-    return _made_once(layout).get("remade", lambda: remade_cotangent_changes(layout.vertices, layout.faces))
+    return _made_once(layout).get("remade", lambda: nonlinear_changes(layout.vertices, layout.faces))
 
 
 def _walks_of(layout):

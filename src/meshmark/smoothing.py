@@ -264,7 +264,7 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
     # (far below the watermark) at half the memory of a million-vertex fit.
     templates = _smoothing_columns(walks, original, lambda change: change.astype(np.float32))
     if remade is None:
-        remade = remade_cotangent_changes(original, faces)
+        remade = nonlinear_changes(original, faces)
     templates += [change.astype(np.float32) for change in (remade() if callable(remade) else remade)]
     rows = np.arange(0, len(original), max(1, -(-len(original) // FIT_VERTICES)))
     columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis) for axis in range(3)]
@@ -329,6 +329,12 @@ def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
     return out
 
 
+def nonlinear_changes(vertices, faces):
+    """The changes of the original that the fits hold beside the walks' powers: those of
+    :func:`remade_cotangent_changes`, then those of :func:`two_step_changes` (float32 arrays)."""
+    return remade_cotangent_changes(vertices, faces) + two_step_changes(vertices, faces)
+
+
 def two_step_changes(vertices, faces, steps=TWO_STEP_STEPS, threshold=TWO_STEP_THRESHOLD,
                      normal_steps=TWO_STEP_NORMAL_STEPS, fit_steps=TWO_STEP_FIT_STEPS):
     """The changes the two-step smoother (:func:`two_step_smoothing`) makes to ``vertices``, one
@@ -348,10 +354,8 @@ def two_step_changes(vertices, faces, steps=TWO_STEP_STEPS, threshold=TWO_STEP_T
     if len(faces) == 0:
         return []
     out = []
-    smoother = _TwoStep(faces, len(original), threshold)
-    current = original
-    for count in range(1, max(steps) + 1):
-        current = smoother.step(current, normal_steps, fit_steps)
+    for count, current in enumerate(_TwoStep(original, faces, threshold).run(original, max(steps), normal_steps,
+                                                                            fit_steps), start=1):
         if not np.all(np.isfinite(current)):
             break
         if count in steps:
@@ -402,77 +406,91 @@ def two_step_smoothing(vertices, faces, steps=1, threshold=TWO_STEP_THRESHOLD, n
     >>> roughness(two_step_smoothing(noisy, sphere.faces)) < 0.5 * roughness(noisy)
     True
     """
-    current = np.asarray(vertices, dtype=float)
+    current = np.array(vertices, dtype=float)
     faces = np.asarray(faces, dtype=np.int64)
     if len(faces) == 0:
-        return current.copy()
-    smoother = _TwoStep(faces, len(current), threshold)
-    for _ in range(steps):
-        current = smoother.step(current, normal_steps, fit_steps)
+        return current
+    for current in _TwoStep(current, faces, threshold).run(current, steps, normal_steps, fit_steps):
+        pass
     return current
 
 
 class _TwoStep:
-    """What :func:`two_step_smoothing` needs of the connectivity, made once: the (m, m) CSR pattern of
-    each face's one-sided neighbourhood (faces sharing a vertex with it, at or before it in storage
-    order), the (n, m) vertex-face incidence (one entry per corner, repeated corners summed) and
-    each vertex's corner count."""
+    """What :func:`two_step_smoothing` needs of the connectivity, made once: the CSR pattern of each
+    face's one-sided neighbourhood (the faces sharing a vertex with it, at or before it in storage
+    order), the vertex-face incidence (one entry per corner, repeated corners summed) and each
+    vertex's corner count.
 
-    # Neighbour pairs whose weights are made at a time (bounds the gathered normals' memory).
-    CHUNK = 1 << 21
+    The work is done with the vertices and the faces renamed in a locality order
+    (:func:`meshmark.geometry.locality_order` of the points and of the face centroids): each face's
+    neighbours then lie near it in memory, which makes the gathers and products of a million-vertex
+    mesh several times faster when its file lists the faces in no spatial order. The one-sided
+    neighbourhood is still that of the storage order: only the names change. :meth:`run` takes
+    and gives vertices in the caller's order."""
 
-    def __init__(self, faces, n, threshold):
-        m = len(faces)
+    def __init__(self, vertices, faces, threshold):
+        vertices = np.asarray(vertices, dtype=float)
+        n, m = len(vertices), len(faces)
         index = np.int32 if max(n, m) < 2**31 else np.int64
-        incidence = scipy.sparse.csr_matrix(
-            (np.ones(3 * m), faces.ravel().astype(index), np.arange(0, 3 * m + 1, 3, dtype=index)), shape=(m, n))
-        self._incidence = incidence.T.tocsr()  # vertex by face, corners of one face summed
+        self._vertex_order = locality_order(vertices)
+        vertex_rank = np.empty(n, dtype=np.int64)
+        vertex_rank[self._vertex_order] = np.arange(n)
+        face_order = locality_order(vertices[faces].mean(axis=1))
+        self._faces = vertex_rank[faces[face_order]].astype(index)
+        # Face by vertex (a repeated corner counted twice), and vertex by face.
+        by_face = scipy.sparse.csr_matrix((np.ones(3 * m), self._faces.ravel(), np.arange(0, 3 * m + 1, 3, dtype=index)),
+                                          shape=(m, n))
+        self._incidence = by_face.T.tocsr()
         self._incidence.sum_duplicates()
         self._count = np.asarray(self._incidence.sum(axis=1)).ravel()
-        shared = (incidence @ self._incidence).tocsr()  # face by face: the vertices they share
-        lower = scipy.sparse.tril(shared, format="csr")
-        lower.sort_indices()
-        self._indptr, self._indices = lower.indptr, lower.indices
-        self._rows = np.repeat(np.arange(m, dtype=index), np.diff(lower.indptr))
-        self._faces = faces
+        shared = by_face @ self._incidence  # face by face: the faces sharing a vertex (itself included)
+        rows = np.repeat(np.arange(m, dtype=index), np.diff(shared.indptr))
+        # One-sided in the storage order: g is f's neighbour only if it is stored at or before f.
+        keep = face_order[shared.indices] <= face_order[rows]
+        self._rows, self._indices = rows[keep], shared.indices[keep].astype(index)
+        self._indptr = np.concatenate([[0], np.cumsum(np.bincount(self._rows, minlength=m))]).astype(index)
         self._shape = (m, m)
         self._sigma = max(0.0, float(np.cos(np.radians(threshold))))
 
-    def normals(self, vertices):
-        points = [np.take(vertices, self._faces[:, corner], axis=0) for corner in range(3)]
-        return _unit_rows(np.cross(points[1] - points[0], points[2] - points[0])), points
+    def run(self, vertices, steps, normal_steps, fit_steps):
+        """The vertices after each outer step (a generator; arrays in the caller's order)."""
+        current = np.asarray(vertices, dtype=float)[self._vertex_order]
+        for _ in range(steps):
+            current = self._step(current, normal_steps, fit_steps)
+            out = np.empty_like(current)
+            out[self._vertex_order] = current
+            yield out
 
-    def smooth(self, normals):
-        weights = np.empty(len(self._indices))
-        for start in range(0, len(weights), self.CHUNK):
-            rows, cols = self._rows[start : start + self.CHUNK], self._indices[start : start + self.CHUNK]
-            cosine = np.einsum("ij,ij->i", np.take(normals, rows, axis=0), np.take(normals, cols, axis=0))
-            weights[start : start + len(rows)] = np.square(np.maximum(cosine - self._sigma, 0.0))
-        matrix = scipy.sparse.csr_matrix((weights, self._indices, self._indptr), shape=self._shape)
-        return _unit_rows(matrix @ normals)
-
-    def fit(self, vertices, normals, points=None):
-        if points is None:
-            points = [np.take(vertices, self._faces[:, corner], axis=0) for corner in range(3)]
-        centroid = (points[0] + points[1] + points[2]) / 3.0
-        x, y, z = normals.T
-        per_face = np.column_stack([normals * np.einsum("ij,ij->i", normals, centroid)[:, None],
-                                    x * x, y * y, z * z, x * y, x * z, y * z])
-        summed = self._incidence @ per_face
-        xx, yy, zz, xy, xz, yz = summed[:, 3:].T
-        px, py, pz = vertices.T
-        pull = summed[:, :3] - np.column_stack([xx * px + xy * py + xz * pz, xy * px + yy * py + yz * pz,
-                                                xz * px + yz * py + zz * pz])
-        has = self._count > 0
-        return vertices + np.where(has, 1.0 / np.where(has, self._count, 1.0), 0.0)[:, None] * pull
-
-    def step(self, vertices, normal_steps, fit_steps):
-        normals, points = self.normals(vertices)
+    def _step(self, vertices, normal_steps, fit_steps):
+        corners = [np.take(vertices, self._faces[:, k], axis=0) for k in range(3)]
+        normals = _unit_rows(np.cross(corners[1] - corners[0], corners[2] - corners[0]))
         for _ in range(normal_steps):
-            normals = self.smooth(normals)
+            normals = self._smooth(normals)
+        # n n^T of each face (xx, yy, zz, xy, xz, yz), fixed while the vertices follow the normals.
+        x, y, z = normals.T
+        outer = np.column_stack([x * x, y * y, z * z, x * y, x * z, y * z])
+        own = self._incidence @ outer
+        has = self._count > 0
+        inverse = np.where(has, 1.0 / np.where(has, self._count, 1.0), 0.0)[:, None]
         for k in range(fit_steps):
-            vertices = self.fit(vertices, normals, points if k == 0 else None)
+            if k:
+                corners = [np.take(vertices, self._faces[:, c], axis=0) for c in range(3)]
+            # Each vertex p moves by the mean over its corners of n n^T (centroid - p).
+            pull = self._incidence @ _symmetric_times(outer, (corners[0] + corners[1] + corners[2]) / 3.0)
+            vertices = vertices + inverse * (pull - _symmetric_times(own, vertices))
         return vertices
+
+    def _smooth(self, normals):
+        cosine = np.einsum("ij,ij->i", np.take(normals, self._rows, axis=0), np.take(normals, self._indices, axis=0))
+        weights = np.square(np.maximum(cosine - self._sigma, 0.0))
+        return _unit_rows(scipy.sparse.csr_matrix((weights, self._indices, self._indptr), shape=self._shape) @ normals)
+
+
+def _symmetric_times(entries, vectors):
+    """Row i: the symmetric 3 x 3 matrix of ``entries[i]`` (xx, yy, zz, xy, xz, yz) times ``vectors[i]``."""
+    xx, yy, zz, xy, xz, yz = entries.T
+    px, py, pz = vectors.T
+    return np.column_stack([xx * px + xy * py + xz * pz, xy * px + yy * py + yz * pz, xz * px + yz * py + zz * pz])
 
 
 def _unit_rows(vectors):
