@@ -332,7 +332,10 @@ def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
 def nonlinear_changes(vertices, faces):
     """The changes of the original that the fits hold beside the walks' powers: those of
     :func:`remade_cotangent_changes`, then those of :func:`two_step_changes` (float32 arrays)."""
-    return remade_cotangent_changes(vertices, faces) + two_step_changes(vertices, faces)
+    # Two chains of steps that do not depend on each other: each on a core of its own.
+    remade, two_step = on_threads([lambda: remade_cotangent_changes(vertices, faces),
+                                   lambda: two_step_changes(vertices, faces)])
+    return remade + two_step
 
 
 def two_step_changes(vertices, faces, steps=TWO_STEP_STEPS, threshold=TWO_STEP_THRESHOLD,
@@ -440,6 +443,7 @@ class _TwoStep:
         # Face by vertex (a repeated corner counted twice), and vertex by face.
         by_face = scipy.sparse.csr_matrix((np.ones(3 * m), self._faces.ravel(), np.arange(0, 3 * m + 1, 3, dtype=index)),
                                           shape=(m, n))
+        self._by_face = by_face
         self._incidence = by_face.T.tocsr()
         self._incidence.sum_duplicates()
         self._count = np.asarray(self._incidence.sum(axis=1)).ravel()
@@ -462,8 +466,9 @@ class _TwoStep:
             yield out
 
     def _step(self, vertices, normal_steps, fit_steps):
-        corners = [np.take(vertices, self._faces[:, k], axis=0) for k in range(3)]
-        normals = _unit_rows(np.cross(corners[1] - corners[0], corners[2] - corners[0]))
+        a, b, c = (np.take(vertices, self._faces[:, k], axis=0) for k in range(3))
+        normals = _unit_rows(np.cross(b - a, c - a))
+        del a, b, c
         for _ in range(normal_steps):
             normals = self._smooth(normals)
         # n n^T of each face (xx, yy, zz, xy, xz, yz), fixed while the vertices follow the normals.
@@ -472,11 +477,9 @@ class _TwoStep:
         own = self._incidence @ outer
         has = self._count > 0
         inverse = np.where(has, 1.0 / np.where(has, self._count, 1.0), 0.0)[:, None]
-        for k in range(fit_steps):
-            if k:
-                corners = [np.take(vertices, self._faces[:, c], axis=0) for c in range(3)]
+        for _ in range(fit_steps):
             # Each vertex p moves by the mean over its corners of n n^T (centroid - p).
-            pull = self._incidence @ _symmetric_times(outer, (corners[0] + corners[1] + corners[2]) / 3.0)
+            pull = self._incidence @ _symmetric_times(outer, (self._by_face @ vertices) / 3.0)
             vertices = vertices + inverse * (pull - _symmetric_times(own, vertices))
         return vertices
 
