@@ -2,9 +2,11 @@
 
 Run: python benchmarks/false_alarms.py [--mesh-dir ../shared/meshes] [--keys 250] [--csv trials.csv]
      [--message-keys 100] [--wrong-messages 50] [--message-csv message_trials.csv]
+     [--extra-attack LABEL SPEC ...]
 
 For every shared mesh, every attack (none, noise 0.1 / 0.3 %, Laplacian smoothing x10,
-simplification 50 %, cropping 30 %, an affine map alone and with 0.3 % noise) and both states of the suspect (the owner's unmarked original,
+simplification 50 %, cropping 30 %, an affine map alone and with 0.3 % noise; and any
+``--extra-attack``, e.g. ``--extra-attack "two-step x1" meshlab_twostep:1``) and both states of the suspect (the owner's unmarked original,
 attacked; and the owner's watermarked copy, attacked), the suspect is registered and resampled
 once (the key-independent, slow part of detection), then decoded with ``--keys`` random keys that
 are not the owner's (cheap). Every decode is one trial under the null hypothesis "this suspect
@@ -104,7 +106,7 @@ def evidence(scheme, layout, sample, key, n_bits, params):
     }
 
 
-def run_mesh(path, n_keys, scheme, log, message_keys=0, wrong_messages=0):
+def run_mesh(path, n_keys, scheme, log, message_keys=0, wrong_messages=0, attack_list=ATTACKS):
     """All trials on one mesh: (null trials, owner's-key trials, message-payload trials)."""
     name = path.name
     original = io.load_mesh(path)
@@ -116,7 +118,7 @@ def run_mesh(path, n_keys, scheme, log, message_keys=0, wrong_messages=0):
     owner = Key.from_passphrase(OWNER)
     copies = message_copies(original, log) if message_keys or wrong_messages else []
     null, own, message_trials = [], [], []
-    for attack_name, spec in ATTACKS:
+    for attack_name, spec in attack_list:
         for state, vertices in (("unmarked", original.vertices), ("marked", marked.vertices)):
             started = time.perf_counter()
             suspect, faces = attacks.apply(spec, vertices, original.faces, seed=1) if spec else (vertices, original.faces)
@@ -466,7 +468,10 @@ def main():
     parser.add_argument("--message-keys", type=int, default=100, help="wrong keys per suspect and message payload")
     parser.add_argument("--wrong-messages", type=int, default=50, help="wrong expected messages per suspect and payload")
     parser.add_argument("--message-csv", help="also write every message trial to this CSV file")
+    parser.add_argument("--extra-attack", nargs=2, action="append", default=[], metavar=("LABEL", "SPEC"),
+                        help="one more attack after the eight (e.g. 'two-step x1' meshlab_twostep:1); repeatable")
     args = parser.parse_args()
+    attack_list = ATTACKS + [tuple(pair) for pair in args.extra_attack]
     scheme = schemes.get("bnbw")
     started = time.perf_counter()
     null, own, message_trials = [], [], []
@@ -476,7 +481,7 @@ def main():
             print(f"skipping {path}: not found", file=sys.stderr)
             continue
         more_null, more_own, more_messages = run_mesh(path, args.keys, scheme, lambda line: print(line, file=sys.stderr),
-                                                      args.message_keys, args.wrong_messages)
+                                                      args.message_keys, args.wrong_messages, attack_list)
         null += more_null
         own += more_own
         message_trials += more_messages
@@ -493,7 +498,7 @@ def main():
                 writer.writerows(message_trials)
     if not null:
         return
-    print(f"## False alarms: {len(null):,} trials on {len({t['mesh'] for t in null})} meshes x {len(ATTACKS)} "
+    print(f"## False alarms: {len(null):,} trials on {len({t['mesh'] for t in null})} meshes x {len(attack_list)} "
           f"attacks x (unmarked, marked with another key) x {args.keys} keys\n")
     print(f"meshmark {meshmark.__version__}, additive mode, strength 1e-4, 50 sections, level 3; "
           f"64-bit payload, 16 bits on {', '.join(sorted(SMALL))}; {platform.machine()}; {elapsed / 60:.1f} min.\n")

@@ -19,8 +19,13 @@ probability: the chips stay independent of whatever the fit leaves.
 The fits also hold the changes of one non-linear smoother, the cotangent Laplacian whose weights
 are made again from the vertices at every step (as MeshLab's and most tools' cotangent smoothing
 does): on a curved scan its response departs from any power of the original's fixed-weight walk
-by more than the mark (:func:`remade_cotangent_changes`). The fit on the vertices holds them
-always, the fit along the rays after a fit on the vertices was taken out.
+by more than the mark (:func:`remade_cotangent_changes`); and of a feature-preserving one, the
+two-step smoother (Taubin 2001; Belyaev and Ohtake 2003) whose normal smoothing averages each
+face with the faces sharing a vertex with it that are stored at or before it
+(:func:`two_step_smoothing`, :func:`two_step_changes`): its output depends on the order of the
+faces by about its own size, and the original's face order is the suspect's. The fit on the
+vertices holds them always, the fit along the rays after a fit on the vertices was taken out
+(:func:`nonlinear_changes`).
 """
 from __future__ import annotations
 
