@@ -461,6 +461,9 @@ class _TwoStep:
         self._shape = (m, m)
         self._sigma = max(0.0, float(np.cos(np.radians(threshold))))
 
+    # Neighbour pairs whose cosines are made at a time.
+    CHUNK = 1 << 15
+
     def run(self, vertices, steps, normal_steps, fit_steps):
         """The vertices after each outer step (a generator; arrays in the caller's order)."""
         current = np.asarray(vertices, dtype=float)[self._vertex_order]
@@ -476,29 +479,62 @@ class _TwoStep:
         del a, b, c
         for _ in range(normal_steps):
             normals = self._smooth(normals)
-        # n n^T of each face (xx, yy, zz, xy, xz, yz), fixed while the vertices follow the normals.
+        # n n^T / 3 of each face (xx, yy, zz, xy, xz, yz), fixed while the vertices follow the
+        # normals, and the sum of n n^T over each vertex's corners.
         x, y, z = normals.T
         outer = np.column_stack([x * x, y * y, z * z, x * y, x * z, y * z])
-        own = self._incidence @ outer
+        own = np.ascontiguousarray((self._incidence @ outer).T)
+        outer = np.ascontiguousarray(outer.T / 3.0)
         has = self._count > 0
         inverse = np.where(has, 1.0 / np.where(has, self._count, 1.0), 0.0)[:, None]
+        sums, pulls, held = np.empty((len(self._faces), 3)), np.empty((len(self._faces), 3)), np.empty_like(vertices)
+        pull, vertices = np.empty_like(vertices), np.array(vertices)
         for _ in range(fit_steps):
             # Each vertex p moves by the mean over its corners of n n^T (centroid - p).
-            pull = self._incidence @ _symmetric_times(outer, (self._by_face @ vertices) / 3.0)
-            vertices = vertices + inverse * (pull - _symmetric_times(own, vertices))
+            _symmetric_times(outer, _product_into(self._by_face, vertices, sums), pulls)
+            _product_into(self._incidence, pulls, pull)
+            pull -= _symmetric_times(own, vertices, held)
+            pull *= inverse
+            vertices += pull
         return vertices
 
     def _smooth(self, normals):
-        cosine = np.einsum("ij,ij->i", np.take(normals, self._rows, axis=0), np.take(normals, self._indices, axis=0))
-        weights = np.square(np.maximum(cosine - self._sigma, 0.0))
-        return _unit_rows(scipy.sparse.csr_matrix((weights, self._indices, self._indptr), shape=self._shape) @ normals)
+        # The cosines of the neighbour pairs a cache-sized chunk at a time, into buffers made once
+        # (a million-vertex mesh has 1.4e7 pairs: whole-array temporaries cost more in page faults
+        # than in arithmetic), then one product into a buffer of its own.
+        if not hasattr(self, "_weights"):
+            self._weights = np.empty(len(self._indices))
+            self._buffers = np.empty((2, min(self.CHUNK, len(self._indices)), 3)), np.empty(min(self.CHUNK, len(self._indices)))
+            self._summed = [np.empty_like(normals), np.empty_like(normals)]
+        (near, far), cosine = self._buffers
+        for start in range(0, len(self._weights), self.CHUNK):
+            rows, cols = self._rows[start : start + self.CHUNK], self._indices[start : start + self.CHUNK]
+            count = len(rows)
+            np.take(normals, rows, axis=0, out=near[:count])
+            np.take(normals, cols, axis=0, out=far[:count])
+            part = cosine[:count]
+            np.einsum("ij,ij->i", near[:count], far[:count], out=part)
+            part -= self._sigma
+            np.maximum(part, 0.0, out=part)
+            np.square(part, out=self._weights[start : start + count])
+        matrix = scipy.sparse.csr_matrix((self._weights, self._indices, self._indptr), shape=self._shape)
+        # Two output buffers in turn: the product never writes into the normals it reads.
+        out = self._summed[0] if normals is not self._summed[0] else self._summed[1]
+        summed = _product_into(matrix, np.ascontiguousarray(normals), out)
+        length = np.sqrt(np.einsum("ij,ij->i", summed, summed))
+        summed /= np.where(length > 0, length, np.inf)[:, None]
+        return summed
 
 
-def _symmetric_times(entries, vectors):
-    """Row i: the symmetric 3 x 3 matrix of ``entries[i]`` (xx, yy, zz, xy, xz, yz) times ``vectors[i]``."""
-    xx, yy, zz, xy, xz, yz = entries.T
-    px, py, pz = vectors.T
-    return np.column_stack([xx * px + xy * py + xz * pz, xy * px + yy * py + yz * pz, xz * px + yz * py + zz * pz])
+def _symmetric_times(entries, vectors, out):
+    """Row i of ``out``: the symmetric 3 x 3 matrix of column i of ``entries`` (rows xx, yy, zz,
+    xy, xz, yz) times ``vectors[i]``; returns ``out``."""
+    xx, yy, zz, xy, xz, yz = entries
+    px, py, pz = (np.ascontiguousarray(column) for column in vectors.T)
+    out[:, 0] = xx * px + xy * py + xz * pz
+    out[:, 1] = xy * px + yy * py + yz * pz
+    out[:, 2] = xz * px + yz * py + zz * pz
+    return out
 
 
 def _unit_rows(vectors):
