@@ -268,7 +268,8 @@ def _layout_walks(layout):
 
 
 def _layout_remade(layout):
-    """The layout's :func:`meshmark.smoothing.remade_cotangent_changes`, made once whichever
+    """The layout's :func:`meshmark.smoothing.nonlinear_changes` (the remade cotangent and the
+    two-step smoother's changes of the original), made once whichever
     thread asks first (the others wait)."""
     return _made_once(layout).get("remade", lambda: nonlinear_changes(layout.vertices, layout.faces))
 

@@ -227,9 +227,9 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
         Fit a second time with each vertex weighted by the inverse of the first fit's local
         squared residual (:data:`REWEIGHT_STEPS`).
     remade : list of (n, 3) arrays, or a callable returning it, optional
-        :func:`remade_cotangent_changes` of the original, more columns of the fit; a callable
-        is called only if the suspect looks smoothed; None makes them here (then), ``[]`` fits
-        without them.
+        :func:`nonlinear_changes` of the original (the remade cotangent and the two-step
+        smoother's changes), more columns of the fit; a callable is called only if the suspect
+        looks smoothed; None makes them here (then), ``[]`` fits without them.
 
     Returns
     -------
@@ -408,10 +408,11 @@ def two_step_smoothing(vertices, faces, steps=1, threshold=TWO_STEP_THRESHOLD, n
     --------
     >>> import trimesh
     >>> sphere = trimesh.creation.icosphere(subdivisions=2)
-    >>> noisy = sphere.vertices * (1 + 0.01 * np.random.default_rng(0).normal(size=(162, 1)))
-    >>> def roughness(v):
-    ...     return float(np.std(np.linalg.norm(v, axis=1)))
-    >>> roughness(two_step_smoothing(noisy, sphere.faces)) < 0.5 * roughness(noisy)
+    >>> bumpy = sphere.vertices * (1 + 0.05 * np.sin(5 * sphere.vertices[:, :1]))
+    >>> smoothed = two_step_smoothing(bumpy, sphere.faces)
+    >>> reordered = two_step_smoothing(bumpy, sphere.faces[::-1])  # the same faces, stored backwards
+    >>> change = np.abs(smoothed - bumpy).max()
+    >>> bool(np.abs(reordered - smoothed).max() > 0.1 * change)
     True
     """
     current = np.array(vertices, dtype=float)
@@ -868,7 +869,7 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
         table per walk in order, made once per original; or None to have them made here.
     remade : list of (n, 3) arrays, or a callable returning it
         Changes of the original whose along-ray fields are more columns of the fit (detection
-        passes :func:`remade_cotangent_changes` after a fit on the vertices took them out: what
+        passes :func:`nonlinear_changes` after a fit on the vertices took them out: what
         that fit leaves along the rays is read better with them); a callable is called only if
         the suspect looks smoothed. Empty by default.
 
