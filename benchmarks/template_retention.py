@@ -63,7 +63,7 @@ def main(argv=None):
     signs = np.sign(embedded)
     vertices, faces = np.asarray(original.vertices, dtype=float), np.asarray(original.faces)
     order = np.random.default_rng(1).permutation(len(faces))
-    shipped_remade = resample._layout_remade
+    shipped_remade, shipped_two_step = resample._layout_remade, resample._layout_two_step
     print(f"`python benchmarks/template_retention.py --mesh {args.mesh} --attacks \"{args.attacks}\" "
           f"--variants \"{args.variants}\"`\n")
     print("| mesh | attack | variant | keep | resid / mark | z | control z | explained (marked) | explained (control) |")
@@ -74,8 +74,7 @@ def main(argv=None):
         for variant in args.variants.split(";"):
             resample.cancel_smoothing, resample.cancel_along_rays, smoothing._smoothing_columns = smoothing_ideas._SHIPPED
             resample._layout_remade = (lambda layout: []) if variant == "walks" else shipped_remade
-            if variant == "cotangent":
-                resample._layout_remade = lambda layout: smoothing.remade_cotangent_changes(layout.vertices, layout.faces)
+            resample._layout_two_step = (lambda layout: []) if variant in ("walks", "cotangent") else shipped_two_step
             if variant == "twostep":
                 smoothing_ideas.use_twostep()
             elif variant == "oracle":
@@ -95,7 +94,7 @@ def main(argv=None):
             print(f"| {args.mesh} | `{spec}` | {variant} | {keep:.3f} | {resid:.2f} | {z:.2f} | {zc:.2f} | "
                   f"{shares(read.cancelled)} | {shares(control.cancelled)} |", flush=True)
             del started
-    resample._layout_remade = shipped_remade
+    resample._layout_remade, resample._layout_two_step = shipped_remade, shipped_two_step
 
 
 if __name__ == "__main__":

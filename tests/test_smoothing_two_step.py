@@ -5,8 +5,7 @@ import pytest
 import trimesh
 
 from meshmark import attacks
-from meshmark.smoothing import cancel_smoothing, nonlinear_changes, remade_cotangent_changes, two_step_changes, \
-    two_step_smoothing
+from meshmark.smoothing import cancel_smoothing, remade_cotangent_changes, two_step_changes, two_step_smoothing
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +113,6 @@ def test_two_step_changes_shapes_and_edge_cases(bumpy):
     moved = two_step_smoothing(extra, degenerate)
     assert np.all(np.isfinite(moved)) and np.array_equal(moved[-1], extra[-1])
     assert np.array_equal(two_step_smoothing(vertices, faces, steps=0), vertices)
-    assert len(nonlinear_changes(vertices, faces)) == len(remade_cotangent_changes(vertices, faces)) + 4
 
 
 def test_the_smoother_is_the_benchmarks_two_step_attack(bumpy):
@@ -133,7 +131,24 @@ def test_the_fit_follows_two_step_smoothing(bumpy):
     original, faces = bumpy
     smoothed, _ = attacks.apply("meshlab_twostep:3", original, faces, seed=0)
     fit = cancel_smoothing(smoothed, original, faces)
-    without = cancel_smoothing(smoothed, original, faces, remade=remade_cotangent_changes(original, faces))
-    assert fit.applied and 1.0 - fit.explained <= 1e-6
+    without = cancel_smoothing(smoothed, original, faces, two_step=[])
+    assert fit.applied and fit.two_step and not without.two_step and 1.0 - fit.explained <= 1e-6
     left = _rms(fit.vertices - original)
     assert left <= 0.01 * _rms(without.vertices - original)
+
+
+def test_the_two_step_columns_are_made_only_for_a_suspect_the_rest_leaves_far_from_explained(bumpy):
+    original, faces = bumpy
+    made = []
+
+    def two_step():
+        made.append(True)
+        return two_step_changes(original, faces)
+
+    for spec in ("smooth:iterations=10,lam=0.1", "meshlab_laplacian:10"):
+        smoothed, _ = attacks.apply(spec, original, faces, seed=0)
+        fit = cancel_smoothing(smoothed, original, faces, two_step=two_step)
+        assert fit.applied and not fit.two_step
+    assert not made
+    smoothed, _ = attacks.apply("meshlab_twostep:1", original, faces, seed=0)
+    assert cancel_smoothing(smoothed, original, faces, two_step=two_step).two_step and made == [True]

@@ -22,7 +22,8 @@ import numpy as np
 from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from ._threads import lower_priority, on_threads
-from .smoothing import cancel_along_rays, cancel_smoothing, fields_context, lazy_walks, nonlinear_changes, ray_fields
+from .smoothing import (cancel_along_rays, cancel_smoothing, fields_context, lazy_walks, ray_fields,
+                        remade_cotangent_changes, two_step_changes)
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -148,12 +149,13 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     # Smoothing moves the original far more than the mark: what a fit of the original's own
     # smoothings explains is taken out, exactly on the vertices when the suspect keeps the
     # connectivity, else along the rays after resampling (shares of the change, by stage).
-    cancelled = {}
+    cancelled, two_step = {}, False
     if same_connectivity and options.cancel_on_vertices:
         fit = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces, walks=lambda: _layout_walks(layout),
-                               step=layout.first_step, remade=lambda: _layout_remade(layout))
+                               step=layout.first_step, remade=lambda: _layout_remade(layout),
+                               two_step=lambda: _layout_two_step(layout))
         if fit.applied:
-            suspect_vertices, cancelled["vertices"] = fit.vertices, fit.explained
+            suspect_vertices, cancelled["vertices"], two_step = fit.vertices, fit.explained, fit.two_step
     smoothed = time.perf_counter()
     surface = Surface(suspect_vertices, suspect_faces, origin=layout.centre)
     # Only readable vertices can give evidence, so only their rays are cast.
@@ -189,8 +191,10 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
                              walks=lambda: _layout_walks(layout), step=layout.first_step,
                              fields=lambda: smoothing_fields(layout),
                              # After a fit on the vertices (a smoother that kept the connectivity)
-                             # the rays read what it left with the remade smoother's columns too.
-                             remade=(lambda: _layout_remade(layout)) if "vertices" in cancelled else ())
+                             # the rays read what it left with the non-linear smoothers' columns
+                             # that fit held.
+                             remade=(lambda: _layout_remade(layout) + (_layout_two_step(layout) if two_step else []))
+                             if "vertices" in cancelled else ())
            if options.cancel_along_rays else None)
     stop = layout.__dict__.get("_fields_stop")
     if stop is not None:  # fields made ahead for this suspect (api.detect) are needed no more
@@ -268,10 +272,15 @@ def _layout_walks(layout):
 
 
 def _layout_remade(layout):
-    """The layout's :func:`meshmark.smoothing.nonlinear_changes` (the remade cotangent and the
-    two-step smoother's changes of the original), made once whichever
+    """The layout's :func:`meshmark.smoothing.remade_cotangent_changes`, made once whichever
     thread asks first (the others wait)."""
-    return _made_once(layout).get("remade", lambda: nonlinear_changes(layout.vertices, layout.faces))
+    return _made_once(layout).get("remade", lambda: remade_cotangent_changes(layout.vertices, layout.faces))
+
+
+def _layout_two_step(layout):
+    """The layout's :func:`meshmark.smoothing.two_step_changes`, made once whichever thread asks
+    first (the others wait)."""
+    return _made_once(layout).get("two_step", lambda: two_step_changes(layout.vertices, layout.faces))
 
 
 def _walks_of(layout):

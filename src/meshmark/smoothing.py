@@ -24,8 +24,9 @@ two-step smoother (Taubin 2001; Belyaev and Ohtake 2003) whose normal smoothing 
 face with the faces sharing a vertex with it that are stored at or before it
 (:func:`two_step_smoothing`, :func:`two_step_changes`): its output depends on the order of the
 faces by about its own size, and the original's face order is the suspect's. The fit on the
-vertices holds them always, the fit along the rays after a fit on the vertices was taken out
-(:func:`nonlinear_changes`).
+vertices holds the remade cotangent changes always and the two-step ones when the rest leaves
+much of the change (:data:`TWO_STEP_GATE`); the fit along the rays holds those the fit on the
+vertices held, after it was taken out.
 """
 from __future__ import annotations
 
@@ -73,6 +74,10 @@ TWO_STEP_STEPS = (1, 2, 3, 4)
 TWO_STEP_THRESHOLD = 60.0
 TWO_STEP_NORMAL_STEPS = 20
 TWO_STEP_FIT_STEPS = 20
+# ... but only when the fit without them leaves more than this share of the suspect's change
+# (MeshLab's linear and cotangent smoothers leave at most 0.17 of it on bunny, horse and
+# venus_head, its two-step smoothing at least 0.48; a smoothing plus noise leaves ~0.9).
+TWO_STEP_GATE = 0.3
 
 
 def umbrella(n, faces):
@@ -141,6 +146,7 @@ class Cancellation:
     vertices: np.ndarray
     applied: bool
     explained: float
+    two_step: bool = False  # whether the fit held :func:`two_step_changes` (see TWO_STEP_GATE)
 
 
 def lazy_walks(vertices, faces):
@@ -208,7 +214,7 @@ def _smoothing_columns(walks, original, column):
     return [values for columns in per_walk for values in columns]
 
 
-def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=True, remade=None):
+def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=True, remade=None, two_step=None):
     """Take the smoothing of the original out of a suspect that shares its connectivity.
 
     Parameters
@@ -227,9 +233,13 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
         Fit a second time with each vertex weighted by the inverse of the first fit's local
         squared residual (:data:`REWEIGHT_STEPS`).
     remade : list of (n, 3) arrays, or a callable returning it, optional
-        :func:`nonlinear_changes` of the original (the remade cotangent and the two-step
-        smoother's changes), more columns of the fit; a callable is called only if the suspect
-        looks smoothed; None makes them here (then), ``[]`` fits without them.
+        :func:`remade_cotangent_changes` of the original, more columns of the fit; a callable
+        is called only if the suspect looks smoothed; None makes them here (then), ``[]`` fits
+        without them.
+    two_step : list of (n, 3) arrays, or a callable returning it, optional
+        :func:`two_step_changes` of the original, more columns of a second fit made only if the
+        first (walks and ``remade``) leaves more than :data:`TWO_STEP_GATE` of the change; a
+        callable is called only then; None makes them here (then), ``[]`` never fits them.
 
     Returns
     -------
@@ -269,19 +279,33 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
     # (far below the watermark) at half the memory of a million-vertex fit.
     templates = _smoothing_columns(walks, original, lambda change: change.astype(np.float32))
     if remade is None:
-        remade = nonlinear_changes(original, faces)
+        remade = remade_cotangent_changes(original, faces)
     templates += [change.astype(np.float32) for change in (remade() if callable(remade) else remade)]
     rows = np.arange(0, len(original), max(1, -(-len(original) // FIT_VERTICES)))
-    columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis) for axis in range(3)]
-    design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
     target = suspect[rows].ravel()
-    coefficients, *_ = np.linalg.lstsq(design, target, rcond=None)
-    residual = deviation - _vertex_change(coefficients, original, templates)
-    explained = 1.0 - float(np.sum(residual**2)) / total
+
+    def fit(templates):
+        columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis)
+                                                                     for axis in range(3)]
+        design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
+        coefficients, *_ = np.linalg.lstsq(design, target, rcond=None)
+        residual = deviation - _vertex_change(coefficients, original, templates)
+        return design, residual, 1.0 - float(np.sum(residual**2)) / total
+
+    design, residual, explained = fit(templates)
+    # The two-step smoother's columns cost a minute on a million vertices: made only for a
+    # suspect that the linear and cotangent family leaves far from explained.
+    used_two_step = False
+    if 1.0 - explained > TWO_STEP_GATE and not (isinstance(two_step, (list, tuple)) and len(two_step) == 0):
+        more = two_step_changes(original, faces) if two_step is None else two_step() if callable(two_step) else two_step
+        if len(more):
+            templates = templates + [change.astype(np.float32) for change in more]
+            design, residual, explained = fit(templates)
+            used_two_step = True
     if explained < MIN_EXPLAINED:
-        return Cancellation(suspect, False, explained)
+        return Cancellation(suspect, False, explained, used_two_step)
     if not reweight:
-        return Cancellation(original + residual, True, explained)
+        return Cancellation(original + residual, True, explained, used_two_step)
     # An operator outside the family leaves far more where it moved the surface most (curved
     # parts): fitted again with those rows weighted down, the fit follows the flat parts, where
     # the mark is left, instead of spending itself on the curved ones.
@@ -289,7 +313,7 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
     root = _row_weights(np.repeat(level[rows], 3))
     coefficients, *_ = np.linalg.lstsq(design * root[:, None], target * root, rcond=None)
     residual = deviation - _vertex_change(coefficients, original, templates)
-    return Cancellation(original + residual, True, 1.0 - float(np.sum(residual**2)) / total)
+    return Cancellation(original + residual, True, 1.0 - float(np.sum(residual**2)) / total, used_two_step)
 
 
 def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
@@ -332,15 +356,6 @@ def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
         if count in steps:
             out.append((current - original).astype(np.float32))
     return out
-
-
-def nonlinear_changes(vertices, faces):
-    """The changes of the original that the fits hold beside the walks' powers: those of
-    :func:`remade_cotangent_changes`, then those of :func:`two_step_changes` (float32 arrays)."""
-    # Two chains of steps that do not depend on each other: each on a core of its own.
-    remade, two_step = on_threads([lambda: remade_cotangent_changes(vertices, faces),
-                                   lambda: two_step_changes(vertices, faces)])
-    return remade + two_step
 
 
 def two_step_changes(vertices, faces, steps=TWO_STEP_STEPS, threshold=TWO_STEP_THRESHOLD,
@@ -869,7 +884,7 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
         table per walk in order, made once per original; or None to have them made here.
     remade : list of (n, 3) arrays, or a callable returning it
         Changes of the original whose along-ray fields are more columns of the fit (detection
-        passes :func:`nonlinear_changes` after a fit on the vertices took them out: what
+        passes those the fit on the vertices held, after it took them out: what
         that fit leaves along the rays is read better with them); a callable is called only if
         the suspect looks smoothed. Empty by default.
 
