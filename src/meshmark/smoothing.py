@@ -75,8 +75,9 @@ TWO_STEP_THRESHOLD = 60.0
 TWO_STEP_NORMAL_STEPS = 20
 TWO_STEP_FIT_STEPS = 20
 # ... but only when the fit without them leaves more than this share of the suspect's change
-# (MeshLab's linear and cotangent smoothers leave at most 0.17 of it on bunny, horse and
-# venus_head, its two-step smoothing at least 0.48; a smoothing plus noise leaves ~0.9).
+# (of unmarked copies, MeshLab's linear and cotangent smoothers leave at most 0.17 of it on
+# bunny, horse and venus_head, its two-step smoothing at least 0.48, a smoothing plus noise
+# ~0.9; the mark adds what no smoothing explains, so a lightly smoothed marked copy passes too).
 TWO_STEP_GATE = 0.3
 
 
