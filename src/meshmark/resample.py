@@ -24,7 +24,7 @@ from .rays import Surface
 from ._threads import lower_priority, on_threads
 from . import smoothing as _smoothing
 from .smoothing import (RAY_DEPTHS, cancel_along_rays, cancel_smoothing, depth_count, fields_context, lazy_walks,
-                        ray_fields, remade_cotangent_changes)
+                        ray_fields, remade_cotangent_changes, two_step_changes)
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -150,12 +150,13 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     # Smoothing moves the original far more than the mark: what a fit of the original's own
     # smoothings explains is taken out, exactly on the vertices when the suspect keeps the
     # connectivity, else along the rays after resampling (shares of the change, by stage).
-    cancelled = {}
+    cancelled, two_step = {}, False
     if same_connectivity and options.cancel_on_vertices:
         fit = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces, walks=lambda: _layout_walks(layout),
-                               step=layout.first_step, remade=lambda: _layout_remade(layout))
+                               step=layout.first_step, remade=lambda: _layout_remade(layout),
+                               two_step=lambda: _layout_two_step(layout))
         if fit.applied:
-            suspect_vertices, cancelled["vertices"] = fit.vertices, fit.explained
+            suspect_vertices, cancelled["vertices"], two_step = fit.vertices, fit.explained, fit.two_step
     smoothed = time.perf_counter()
     surface = Surface(suspect_vertices, suspect_faces, origin=layout.centre)
     # Only readable vertices can give evidence, so only their rays are cast.
@@ -191,8 +192,10 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
                              walks=lambda: _layout_walks(layout), step=layout.first_step,
                              fields=lambda depth=None: smoothing_fields(layout, depth=depth),
                              # After a fit on the vertices (a smoother that kept the connectivity)
-                             # the rays read what it left with the remade smoother's columns too.
-                             remade=(lambda: _layout_remade(layout)) if "vertices" in cancelled else (),
+                             # the rays read what it left with the non-linear smoothers' columns
+                             # that fit held.
+                             remade=(lambda: _layout_remade(layout) + (_layout_two_step(layout) if two_step else []))
+                             if "vertices" in cancelled else (),
                              # A copy the vertex fit found smoothed gets every power at once; one of
                              # another connectivity only as deep as its change asks.
                              depths=(_smoothing.POWERS[-1],) if "vertices" in cancelled else RAY_DEPTHS)
@@ -281,6 +284,12 @@ def _layout_remade(layout):
     """The layout's :func:`meshmark.smoothing.remade_cotangent_changes`, made once whichever
     thread asks first (the others wait)."""
     return _made_once(layout).get("remade", lambda: remade_cotangent_changes(layout.vertices, layout.faces))
+
+
+def _layout_two_step(layout):
+    """The layout's :func:`meshmark.smoothing.two_step_changes`, made once whichever thread asks
+    first (the others wait)."""
+    return _made_once(layout).get("two_step", lambda: two_step_changes(layout.vertices, layout.faces))
 
 
 def _walks_of(layout):

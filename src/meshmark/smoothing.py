@@ -19,8 +19,14 @@ probability: the chips stay independent of whatever the fit leaves.
 The fits also hold the changes of one non-linear smoother, the cotangent Laplacian whose weights
 are made again from the vertices at every step (as MeshLab's and most tools' cotangent smoothing
 does): on a curved scan its response departs from any power of the original's fixed-weight walk
-by more than the mark (:func:`remade_cotangent_changes`). The fit on the vertices holds them
-always, the fit along the rays after a fit on the vertices was taken out.
+by more than the mark (:func:`remade_cotangent_changes`); and of a feature-preserving one, the
+two-step smoother (Taubin 2001; Belyaev and Ohtake 2003) whose normal smoothing averages each
+face with the faces sharing a vertex with it that are stored at or before it
+(:func:`two_step_smoothing`, :func:`two_step_changes`): its output depends on the order of the
+faces by about its own size, and the original's face order is the suspect's. The fit on the
+vertices holds the remade cotangent changes always and the two-step ones when the rest leaves
+much of the change (:data:`TWO_STEP_GATE`); the fit along the rays holds those the fit on the
+vertices held, after it was taken out.
 """
 from __future__ import annotations
 
@@ -67,6 +73,18 @@ REWEIGHT_FLOOR = 0.01
 # (a full step to the weighted neighbours' mean, weights unclipped) makes to the original after
 # each of these step counts.
 REMADE_STEPS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20)
+# The fit on the vertices also holds the changes of the two-step smoother (normal smoothing over a
+# one-sided, storage-order neighbourhood, then a vertex fit; :func:`two_step_smoothing`) after
+# each of these outer step counts, at this threshold (degrees) and these inner step counts.
+TWO_STEP_STEPS = (1, 2, 3, 4)
+TWO_STEP_THRESHOLD = 60.0
+TWO_STEP_NORMAL_STEPS = 20
+TWO_STEP_FIT_STEPS = 20
+# ... but only when the fit without them leaves more than this share of the suspect's change
+# (of unmarked copies, MeshLab's linear and cotangent smoothers leave at most 0.17 of it on
+# bunny, horse and venus_head, its two-step smoothing at least 0.48, a smoothing plus noise
+# ~0.9; the mark adds what no smoothing explains, so a lightly smoothed marked copy passes too).
+TWO_STEP_GATE = 0.3
 
 
 def umbrella(n, faces):
@@ -135,6 +153,7 @@ class Cancellation:
     vertices: np.ndarray
     applied: bool
     explained: float
+    two_step: bool = False  # whether the fit held :func:`two_step_changes` (see TWO_STEP_GATE)
 
 
 def lazy_walks(vertices, faces):
@@ -202,7 +221,7 @@ def _smoothing_columns(walks, original, column):
     return [values for columns in per_walk for values in columns]
 
 
-def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=True, remade=None):
+def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=True, remade=None, two_step=None):
     """Take the smoothing of the original out of a suspect that shares its connectivity.
 
     Parameters
@@ -224,6 +243,10 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
         :func:`remade_cotangent_changes` of the original, more columns of the fit; a callable
         is called only if the suspect looks smoothed; None makes them here (then), ``[]`` fits
         without them.
+    two_step : list of (n, 3) arrays, or a callable returning it, optional
+        :func:`two_step_changes` of the original, more columns of a second fit made only if the
+        first (walks and ``remade``) leaves more than :data:`TWO_STEP_GATE` of the change; a
+        callable is called only then; None makes them here (then), ``[]`` never fits them.
 
     Returns
     -------
@@ -266,16 +289,30 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
         remade = remade_cotangent_changes(original, faces)
     templates += [change.astype(np.float32) for change in (remade() if callable(remade) else remade)]
     rows = np.arange(0, len(original), max(1, -(-len(original) // FIT_VERTICES)))
-    columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis) for axis in range(3)]
-    design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
     target = suspect[rows].ravel()
-    coefficients, *_ = np.linalg.lstsq(design, target, rcond=None)
-    residual = deviation - _vertex_change(coefficients, original, templates)
-    explained = 1.0 - float(np.sum(residual**2)) / total
+
+    def fit(templates):
+        columns = [original[rows]] + [t[rows] for t in templates] + [_unit_translation(len(rows), axis)
+                                                                     for axis in range(3)]
+        design = np.stack([c.ravel() for c in columns], axis=1).astype(float)
+        coefficients, *_ = np.linalg.lstsq(design, target, rcond=None)
+        residual = deviation - _vertex_change(coefficients, original, templates)
+        return design, residual, 1.0 - float(np.sum(residual**2)) / total
+
+    design, residual, explained = fit(templates)
+    # The two-step smoother's columns cost a minute on a million vertices: made only for a
+    # suspect that the linear and cotangent family leaves far from explained.
+    used_two_step = False
+    if 1.0 - explained > TWO_STEP_GATE and not (isinstance(two_step, (list, tuple)) and len(two_step) == 0):
+        more = two_step_changes(original, faces) if two_step is None else two_step() if callable(two_step) else two_step
+        if len(more):
+            templates = templates + [change.astype(np.float32) for change in more]
+            design, residual, explained = fit(templates)
+            used_two_step = True
     if explained < MIN_EXPLAINED:
-        return Cancellation(suspect, False, explained)
+        return Cancellation(suspect, False, explained, used_two_step)
     if not reweight:
-        return Cancellation(original + residual, True, explained)
+        return Cancellation(original + residual, True, explained, used_two_step)
     # An operator outside the family leaves far more where it moved the surface most (curved
     # parts): fitted again with those rows weighted down, the fit follows the flat parts, where
     # the mark is left, instead of spending itself on the curved ones.
@@ -283,7 +320,7 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
     root = _row_weights(np.repeat(level[rows], 3))
     coefficients, *_ = np.linalg.lstsq(design * root[:, None], target * root, rcond=None)
     residual = deviation - _vertex_change(coefficients, original, templates)
-    return Cancellation(original + residual, True, 1.0 - float(np.sum(residual**2)) / total)
+    return Cancellation(original + residual, True, 1.0 - float(np.sum(residual**2)) / total, used_two_step)
 
 
 def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
@@ -326,6 +363,207 @@ def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
         if count in steps:
             out.append((current - original).astype(np.float32))
     return out
+
+
+def two_step_changes(vertices, faces, steps=TWO_STEP_STEPS, threshold=TWO_STEP_THRESHOLD,
+                     normal_steps=TWO_STEP_NORMAL_STEPS, fit_steps=TWO_STEP_FIT_STEPS):
+    """The changes the two-step smoother (:func:`two_step_smoothing`) makes to ``vertices``, one
+    after each outer step count in ``steps`` (float32, as the fit holds its columns).
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> sphere = trimesh.creation.icosphere(subdivisions=2)
+    >>> bumpy = sphere.vertices * (1 + 0.05 * np.sin(5 * sphere.vertices[:, :1]))
+    >>> changes = two_step_changes(bumpy, sphere.faces)
+    >>> len(changes), changes[0].shape, changes[0].dtype
+    (4, (162, 3), dtype('float32'))
+    """
+    original = np.asarray(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) == 0:
+        return []
+    out = []
+    for count, current in enumerate(_TwoStep(original, faces, threshold).run(original, max(steps), normal_steps,
+                                                                            fit_steps), start=1):
+        if not np.all(np.isfinite(current)):
+            break
+        if count in steps:
+            out.append((current - original).astype(np.float32))
+    return out
+
+
+def two_step_smoothing(vertices, faces, steps=1, threshold=TWO_STEP_THRESHOLD, normal_steps=TWO_STEP_NORMAL_STEPS,
+                       fit_steps=TWO_STEP_FIT_STEPS):
+    """Feature-preserving two-step smoothing (Taubin 2001; Belyaev and Ohtake 2003): the face
+    normals are smoothed, then the vertices are moved so that the faces follow them.
+
+    Each of ``steps`` outer steps takes the unit normals of the current faces and smooths them
+    ``normal_steps`` times, each time all at once from the previous ones: the new normal of face
+    ``f`` is the normalised sum of the normals ``n_g`` of the faces ``g`` that share a vertex with
+    ``f`` *and come at or before it in the storage order* (``g <= f``; ``f`` itself included),
+    weighted by ``max(n_f . n_g - s, 0)^2`` with ``s = max(cos(threshold), 0)`` (normals farther
+    apart than ``threshold`` degrees are not averaged, so creases are kept). Then ``fit_steps``
+    times every vertex ``p`` moves, all at once, by the mean over its faces (one term per corner)
+    of ``n_f (n_f . (c_f - p))``, ``c_f`` the face's current centroid: towards the planes through
+    the centroids that the smoothed normals span.
+
+    The one-sided neighbourhood makes the result depend on the order of the faces (by about the
+    size of the change itself on a scan), not on the order of the vertices nor on the order of
+    the corners within a face. A face of zero area has no normal: it adds nothing and gets none.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float array
+    faces : (m, 3) int array
+    steps, normal_steps, fit_steps : int
+        Outer steps, normal smoothings and vertex fits per outer step.
+    threshold : float
+        Degrees.
+
+    Returns
+    -------
+    (n, 3) float array
+        The smoothed vertices (unreferenced vertices unchanged).
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> sphere = trimesh.creation.icosphere(subdivisions=2)
+    >>> bumpy = sphere.vertices * (1 + 0.05 * np.sin(5 * sphere.vertices[:, :1]))
+    >>> smoothed = two_step_smoothing(bumpy, sphere.faces)
+    >>> reordered = two_step_smoothing(bumpy, sphere.faces[::-1])  # the same faces, stored backwards
+    >>> change = np.abs(smoothed - bumpy).max()
+    >>> bool(np.abs(reordered - smoothed).max() > 0.1 * change)
+    True
+    """
+    current = np.array(vertices, dtype=float)
+    faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) == 0:
+        return current
+    for current in _TwoStep(current, faces, threshold).run(current, steps, normal_steps, fit_steps):
+        pass
+    return current
+
+
+class _TwoStep:
+    """What :func:`two_step_smoothing` needs of the connectivity, made once: the CSR pattern of each
+    face's one-sided neighbourhood (the faces sharing a vertex with it, at or before it in storage
+    order), the vertex-face incidence (one entry per corner, repeated corners summed) and each
+    vertex's corner count.
+
+    The work is done with the vertices and the faces renamed in a locality order
+    (:func:`meshmark.geometry.locality_order` of the points and of the face centroids): each face's
+    neighbours then lie near it in memory, which makes the gathers and products of a million-vertex
+    mesh several times faster when its file lists the faces in no spatial order. The one-sided
+    neighbourhood is still that of the storage order: only the names change. :meth:`run` takes
+    and gives vertices in the caller's order."""
+
+    def __init__(self, vertices, faces, threshold):
+        vertices = np.asarray(vertices, dtype=float)
+        n, m = len(vertices), len(faces)
+        index = np.int32 if max(n, m) < 2**31 else np.int64
+        self._vertex_order = locality_order(vertices)
+        vertex_rank = np.empty(n, dtype=np.int64)
+        vertex_rank[self._vertex_order] = np.arange(n)
+        face_order = locality_order(vertices[faces].mean(axis=1))
+        self._faces = vertex_rank[faces[face_order]].astype(index)
+        # Face by vertex (a repeated corner counted twice), and vertex by face.
+        by_face = scipy.sparse.csr_matrix((np.ones(3 * m), self._faces.ravel(), np.arange(0, 3 * m + 1, 3, dtype=index)),
+                                          shape=(m, n))
+        self._by_face = by_face
+        self._incidence = by_face.T.tocsr()
+        self._incidence.sum_duplicates()
+        self._count = np.asarray(self._incidence.sum(axis=1)).ravel()
+        shared = by_face @ self._incidence  # face by face: the faces sharing a vertex (itself included)
+        rows = np.repeat(np.arange(m, dtype=index), np.diff(shared.indptr))
+        # One-sided in the storage order: g is f's neighbour only if it is stored at or before f.
+        keep = face_order[shared.indices] <= face_order[rows]
+        self._rows, self._indices = rows[keep], shared.indices[keep].astype(index)
+        self._indptr = np.concatenate([[0], np.cumsum(np.bincount(self._rows, minlength=m))]).astype(index)
+        self._shape = (m, m)
+        self._sigma = max(0.0, float(np.cos(np.radians(threshold))))
+
+    # Neighbour pairs whose cosines are made at a time.
+    CHUNK = 1 << 15
+
+    def run(self, vertices, steps, normal_steps, fit_steps):
+        """The vertices after each outer step (a generator; arrays in the caller's order)."""
+        current = np.asarray(vertices, dtype=float)[self._vertex_order]
+        for _ in range(steps):
+            current = self._step(current, normal_steps, fit_steps)
+            out = np.empty_like(current)
+            out[self._vertex_order] = current
+            yield out
+
+    def _step(self, vertices, normal_steps, fit_steps):
+        a, b, c = (np.take(vertices, self._faces[:, k], axis=0) for k in range(3))
+        normals = _unit_rows(np.cross(b - a, c - a))
+        del a, b, c
+        for _ in range(normal_steps):
+            normals = self._smooth(normals)
+        # n n^T / 3 of each face (xx, yy, zz, xy, xz, yz), fixed while the vertices follow the
+        # normals, and the sum of n n^T over each vertex's corners.
+        x, y, z = normals.T
+        outer = np.column_stack([x * x, y * y, z * z, x * y, x * z, y * z])
+        own = np.ascontiguousarray((self._incidence @ outer).T)
+        outer = np.ascontiguousarray(outer.T / 3.0)
+        has = self._count > 0
+        inverse = np.where(has, 1.0 / np.where(has, self._count, 1.0), 0.0)[:, None]
+        sums, pulls, held = np.empty((len(self._faces), 3)), np.empty((len(self._faces), 3)), np.empty_like(vertices)
+        pull, vertices = np.empty_like(vertices), np.array(vertices)
+        for _ in range(fit_steps):
+            # Each vertex p moves by the mean over its corners of n n^T (centroid - p).
+            _symmetric_times(outer, _product_into(self._by_face, vertices, sums), pulls)
+            _product_into(self._incidence, pulls, pull)
+            pull -= _symmetric_times(own, vertices, held)
+            pull *= inverse
+            vertices += pull
+        return vertices
+
+    def _smooth(self, normals):
+        # The cosines of the neighbour pairs a cache-sized chunk at a time, into buffers made once
+        # (a million-vertex mesh has 1.4e7 pairs: whole-array temporaries cost more in page faults
+        # than in arithmetic), then one product into a buffer of its own.
+        if not hasattr(self, "_weights"):
+            self._weights = np.empty(len(self._indices))
+            self._buffers = np.empty((2, min(self.CHUNK, len(self._indices)), 3)), np.empty(min(self.CHUNK, len(self._indices)))
+            self._summed = [np.empty_like(normals), np.empty_like(normals)]
+        (near, far), cosine = self._buffers
+        for start in range(0, len(self._weights), self.CHUNK):
+            rows, cols = self._rows[start : start + self.CHUNK], self._indices[start : start + self.CHUNK]
+            count = len(rows)
+            np.take(normals, rows, axis=0, out=near[:count])
+            np.take(normals, cols, axis=0, out=far[:count])
+            part = cosine[:count]
+            np.einsum("ij,ij->i", near[:count], far[:count], out=part)
+            part -= self._sigma
+            np.maximum(part, 0.0, out=part)
+            np.square(part, out=self._weights[start : start + count])
+        matrix = scipy.sparse.csr_matrix((self._weights, self._indices, self._indptr), shape=self._shape)
+        # Two output buffers in turn: the product never writes into the normals it reads.
+        out = self._summed[0] if normals is not self._summed[0] else self._summed[1]
+        summed = _product_into(matrix, np.ascontiguousarray(normals), out)
+        length = np.sqrt(np.einsum("ij,ij->i", summed, summed))
+        summed /= np.where(length > 0, length, np.inf)[:, None]
+        return summed
+
+
+def _symmetric_times(entries, vectors, out):
+    """Row i of ``out``: the symmetric 3 x 3 matrix of column i of ``entries`` (rows xx, yy, zz,
+    xy, xz, yz) times ``vectors[i]``; returns ``out``."""
+    xx, yy, zz, xy, xz, yz = entries
+    px, py, pz = (np.ascontiguousarray(column) for column in vectors.T)
+    out[:, 0] = xx * px + xy * py + xz * pz
+    out[:, 1] = xy * px + yy * py + yz * pz
+    out[:, 2] = xz * px + yz * py + zz * pz
+    return out
+
+
+def _unit_rows(vectors):
+    """Each row divided by its length; rows of length 0 stay 0."""
+    length = np.sqrt(np.einsum("ij,ij->i", vectors, vectors))
+    return vectors / np.where(length > 0, length, np.inf)[:, None]
 
 
 def _signed_cotangents(vertices, faces):
@@ -668,7 +906,7 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
         table per walk in order, made once per original; or None to have them made here.
     remade : list of (n, 3) arrays, or a callable returning it
         Changes of the original whose along-ray fields are more columns of the fit (detection
-        passes :func:`remade_cotangent_changes` after a fit on the vertices took them out: what
+        passes those the fit on the vertices held, after it took them out: what
         that fit leaves along the rays is read better with them); a callable is called only if
         the suspect looks smoothed. Empty by default.
     depths : tuple of int
