@@ -53,6 +53,11 @@ GROUPS = {
         "isosurface:64", "isosurface:128", "isosurface:256",
         "poisson:depth=8", "poisson:depth=9", "poisson:depth=10",
     ],
+    # Two-step smoothing beside MeshLab's defaults, which the two-step columns model: other settings,
+    # and the faces (and vertices) shuffled before the filter.
+    "twostep-variants": ["meshlab_twostep:iterations=1,normal_threshold=30,normal_steps=10,fit_steps=10",
+                         "meshlab_twostep:iterations=3,normal_threshold=90,normal_steps=5,fit_steps=40",
+                         "reorder+meshlab_twostep:1", "reorder+meshlab_twostep:3"],
     # Issue 15's smoothing target: the MeshLab rows the detector does not model.
     "issue15": ["meshlab_laplacian:10", "meshlab_twostep:1", "meshlab_twostep:3"],
     # The kept group's rows whose copies keep the connectivity and are fitted on the vertices (the only
