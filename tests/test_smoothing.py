@@ -142,18 +142,27 @@ def test_lazy_walks_are_the_lazy_umbrella_and_cotangent_operators_bit_for_bit(bu
         assert np.array_equal(built.data, expected.data)
 
 
-def test_ray_fields_are_the_fields_of_the_smoothings_and_go_on_after_a_stop(bumpy):
-    import threading
-
-    from meshmark.smoothing import POWERS, _along, _smoothings, lazy_walks, ray_fields
+def _ray_fields_case(bumpy, stride):
+    """The walks, rays, normals and rows of a ray-fields test, and the fields it must give: each
+    smoothing's change turned into its along-ray field on every ``stride``-th vertex."""
+    from meshmark.smoothing import _along, _smoothings, lazy_walks
 
     vertices, faces = bumpy
     walks = lazy_walks(vertices, faces)
     rays = vertices / np.linalg.norm(vertices, axis=1)[:, None]
     normals = rays + 0.1 * np.sin(vertices)
-    rows = np.arange(0, len(vertices), 3)
+    rows = np.arange(0, len(vertices), stride)
     along = _along(rays[rows], normals[rows])
     expected = np.array([np.einsum("ij,ij->i", change[rows], along) for change in _smoothings(walks, vertices)])
+    return vertices, walks, rays, normals, rows, expected
+
+
+def test_ray_fields_are_the_fields_of_the_smoothings_and_go_on_after_a_stop(bumpy):
+    import threading
+
+    from meshmark.smoothing import POWERS, ray_fields
+
+    vertices, walks, rays, normals, rows, expected = _ray_fields_case(bumpy, 3)
     assert np.array_equal(ray_fields(walks, vertices, rays, normals, rows), expected)
     stop, progress = threading.Event(), {}
     stop.set()  # stopped before anything: None, and nothing kept but the shared context
@@ -183,15 +192,9 @@ def test_ray_fields_are_the_fields_of_the_smoothings_and_go_on_after_a_stop(bump
 
 
 def test_ray_fields_made_to_a_depth_go_on_deeper_from_where_they_got(bumpy):
-    from meshmark.smoothing import POWERS, _along, _smoothings, depth_count, lazy_walks, ray_fields
+    from meshmark.smoothing import POWERS, depth_count, ray_fields
 
-    vertices, faces = bumpy
-    walks = lazy_walks(vertices, faces)
-    rays = vertices / np.linalg.norm(vertices, axis=1)[:, None]
-    normals = rays + 0.1 * np.sin(vertices)
-    rows = np.arange(0, len(vertices), 2)
-    along = _along(rays[rows], normals[rows])
-    expected = np.array([np.einsum("ij,ij->i", change[rows], along) for change in _smoothings(walks, vertices)])
+    vertices, walks, rays, normals, rows, expected = _ray_fields_case(bumpy, 2)
     per_walk = len(POWERS)
     progress = {}
     shallow = depth_count(16)

@@ -560,11 +560,11 @@ def _by_correspondence(suspect, original):
         transform = _umeyama_rows(np.compress(inside, source, axis=1), np.compress(inside, target, axis=1),
                                   scratch=True)
         residual = _pair_distances(transform, source, target)
-    if _indistinguishable_from_identity(source, target, residual, inside):
+    unmoved = _pair_distances(Similarity.identity(), source, target)
+    if _indistinguishable_from_identity(unmoved, residual, inside):
         # What the fit found is the mark's own pull on the least squares, not a transform: the
         # copy stays exactly where it is (and on its rays, which resampling then reads directly).
-        transform = Similarity.identity()
-        residual = _pair_distances(transform, source, target)
+        transform, residual = Similarity.identity(), unmoved
         inside = residual <= max(_TRIM_FACTOR * np.median(residual), 1e-12 * diagonal)
     rms = float(np.sqrt(np.mean(residual[inside] ** 2)) / diagonal) if diagonal > 0 else 0.0
     return Registration(transform, rms, float(np.mean(inside)), 1, 1)
@@ -576,23 +576,19 @@ def _by_correspondence(suspect, original):
 IDENTITY_F = 4.0
 
 
-def _indistinguishable_from_identity(source, target, residual, inside):
-    """Whether the similarity fitted to the paired (3, n) rows explains no more of their
-    distances than chance would (an F test of the fit's 7 parameters against leaving the copy
-    where it is, over the kept pairs): then any misalignment left is of the order of the fit's
-    own error, and the copy need not move."""
+def _indistinguishable_from_identity(unmoved, residual, inside):
+    """Whether the similarity whose pair distances are ``residual`` explains no more of the
+    pairs' distances ``unmoved`` (the copy left where it is) than chance would: an F test of the
+    fit's 7 parameters against the identity, over the ``inside`` pairs. Then any misalignment left
+    is of the order of the fit's own error, and the copy need not move."""
     kept = int(np.count_nonzero(inside))
     if kept * 3 <= 7 + 1:
         return False
-    squares = np.zeros(source.shape[1])
-    for s, t in zip(source, target):
-        d = s - t
-        squares += d * d
     fitted = float(np.sum(residual[inside] ** 2))
-    unmoved = float(np.sum(squares[inside]))
+    left = float(np.sum(unmoved[inside] ** 2))
     if fitted == 0.0:
-        return unmoved == 0.0
-    return (unmoved - fitted) / 7.0 <= IDENTITY_F * fitted / (3 * kept - 7)
+        return left == 0.0
+    return (left - fitted) / 7.0 <= IDENTITY_F * fitted / (3 * kept - 7)
 
 
 def _pair_distances(transform, source, target):

@@ -22,9 +22,8 @@ import numpy as np
 from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from ._threads import lower_priority, on_threads
-from . import smoothing as _smoothing
-from .smoothing import (RAY_DEPTHS, cancel_along_rays, cancel_smoothing, depth_count, fields_context, lazy_walks,
-                        ray_fields, remade_cotangent_changes, two_step_changes)
+from .smoothing import (POWERS, RAY_DEPTHS, cancel_along_rays, cancel_smoothing, depth_count, fields_context,
+                        lazy_walks, ray_fields, remade_cotangent_changes, two_step_changes)
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -198,7 +197,7 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
                              if "vertices" in cancelled else (),
                              # A copy the vertex fit found smoothed gets every power at once; one of
                              # another connectivity only as deep as its change asks.
-                             depths=(_smoothing.POWERS[-1],) if "vertices" in cancelled else RAY_DEPTHS)
+                             depths=(POWERS[-1],) if "vertices" in cancelled else RAY_DEPTHS)
            if options.cancel_along_rays else None)
     stop = layout.__dict__.get("_fields_stop")
     if stop is not None:  # fields made ahead for this suspect (api.detect) are needed no more

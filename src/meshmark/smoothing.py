@@ -483,6 +483,12 @@ class _TwoStep:
         self._indptr = np.concatenate([[0], np.cumsum(np.bincount(self._rows, minlength=m))]).astype(index)
         self._shape = (m, m)
         self._sigma = max(0.0, float(np.cos(np.radians(threshold))))
+        # Buffers of the normal smoothing, made once: the weights, a chunk of each pair's two
+        # normals and their cosines, and two outputs used in turn.
+        chunk = min(self.CHUNK, len(self._indices))
+        self._weights = np.empty(len(self._indices))
+        self._buffers = np.empty((2, chunk, 3)), np.empty(chunk)
+        self._summed = [np.empty((m, 3)), np.empty((m, 3))]
 
     # Neighbour pairs whose cosines are made at a time.
     CHUNK = 1 << 15
@@ -525,10 +531,6 @@ class _TwoStep:
         # The cosines of the neighbour pairs a cache-sized chunk at a time, into buffers made once
         # (a million-vertex mesh has 1.4e7 pairs: whole-array temporaries cost more in page faults
         # than in arithmetic), then one product into a buffer of its own.
-        if not hasattr(self, "_weights"):
-            self._weights = np.empty(len(self._indices))
-            self._buffers = np.empty((2, min(self.CHUNK, len(self._indices)), 3)), np.empty(min(self.CHUNK, len(self._indices)))
-            self._summed = [np.empty_like(normals), np.empty_like(normals)]
         (near, far), cosine = self._buffers
         for start in range(0, len(self._weights), self.CHUNK):
             rows, cols = self._rows[start : start + self.CHUNK], self._indices[start : start + self.CHUNK]
@@ -987,8 +989,8 @@ def cancel_along_rays(deviation, known, original, faces, rays, normals, walks=No
         if previous is None:
             half = depth_count(depths[0] // 2)
             keep, start = list(range(4)), 4
-            for k, length in enumerate(lengths):
-                keep += list(range(start, start + (min(half, length) if k < len(walks) else length)))
+            for length in lengths:
+                keep += list(range(start, start + min(half, length)))
                 start += length
             keep += list(range(start, design.shape[1]))
             previous = first_fit(design[::stride][:, keep])[1]
