@@ -58,6 +58,9 @@ GROUPS = {
     "twostep-variants": ["meshlab_twostep:iterations=1,normal_threshold=30,normal_steps=10,fit_steps=10",
                          "meshlab_twostep:iterations=3,normal_threshold=90,normal_steps=5,fit_steps=40",
                          "reorder+meshlab_twostep:1", "reorder+meshlab_twostep:3"],
+    # Bilateral mesh denoising (Fleishman et al. 2003, this package's own implementation: nothing the
+    # detector fits), from light to strong.
+    "bilateral": ["bilateral:iterations=1", "bilateral", "bilateral:iterations=10", "bilateral:iterations=3,radius=2"],
     # Issue 15's smoothing target: the MeshLab rows the detector does not model.
     "issue15": ["meshlab_laplacian:10", "meshlab_twostep:1", "meshlab_twostep:3"],
     # The kept group's rows whose copies keep the connectivity and are fitted on the vertices (the only

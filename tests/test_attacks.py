@@ -29,6 +29,8 @@ SPECS = [
     "meshlab_laplacian",
     "meshlab_twostep:1",
     "meshlab_taubin",
+    "bilateral",
+    "bilateral:iterations=1,radius=2,sigma_s=0.01",
     "isosurface:24",
     "poisson:6",
 ]
@@ -312,6 +314,8 @@ def test_registry_lookup_and_defaults():
         ("subdivide:butterfly", ["method", "sqrt3"]),
         ("remesh:0", ["edge_length", "[0.001, 0.5]"]),
         ("reorder:1", ["takes no parameters"]),
+        ("bilateral:radius=0", ["radius", "(0, 10]"]),
+        ("bilateral:iterations=1.5", ["iterations", "integer"]),
         ("noise:amplitude=0.1,amplitude=0.2", ["twice"]),
         ("", ["non-empty"]),
     ],
@@ -380,6 +384,29 @@ def test_meshlab_two_step_smoothing_keeps_the_faces_of_a_box_flat_where_laplacia
     assert np.array_equal(smoothed_faces, faces) and np.array_equal(smoothed[-1], vertices[-1])
     assert off_the_planes(smoothed) < 0.7 * off_the_planes(noisy)
     assert off_the_planes(attacks.apply("meshlab_laplacian:10", noisy, faces)[0]) > off_the_planes(noisy)
+
+
+def test_bilateral_denoising_flattens_the_noisy_faces_of_a_box_and_keeps_its_edges():
+    """Feature-preserving: the noise on the faces of a box goes down, its 90 degree edges stay
+    sharp (Laplacian smoothing of the same strength rounds them), the connectivity is kept."""
+    box = trimesh.creation.box()
+    for _ in range(4):
+        box = box.subdivide()
+    vertices, faces = np.array(box.vertices, dtype=np.float64), np.array(box.faces, dtype=np.int64)
+    noisy, _ = attacks.apply("noise:0.005", vertices, faces, seed=3)
+
+    def off_the_planes(v):  # mean distance to the nearest face plane of the box
+        return np.abs(np.abs(v) - 0.5).min(axis=1).mean()
+
+    def corner_pull(v):  # how far the 8 corners moved inwards
+        corner = np.abs(vertices).min(axis=1) > 0.49
+        return np.mean(np.linalg.norm(vertices[corner] - v[corner], axis=1))
+
+    denoised, denoised_faces = attacks.apply("bilateral:iterations=3", noisy, faces)
+    assert np.array_equal(denoised_faces, faces)
+    assert off_the_planes(denoised) < 0.7 * off_the_planes(noisy)
+    laplacian, _ = attacks.apply("smooth:iterations=10,lam=0.5", noisy, faces)
+    assert corner_pull(denoised) < 0.5 * corner_pull(laplacian)
 
 
 @pytest.mark.parametrize("spec, tolerance", [("isosurface:32", 0.01), ("poisson:7", 0.01)])

@@ -32,8 +32,10 @@ from typing import Callable
 
 import numpy as np
 import pymeshlab
+import scipy.spatial
 
 from .errors import MeshmarkError, ParameterError
+from .geometry import corners, cross, vertex_normals
 from .registry import Registry
 from .smoothing import umbrella
 
@@ -465,6 +467,64 @@ def taubin(vertices, faces, *, rng, iterations, lam, mu):
     for _ in range(iterations):
         vertices = vertices + lam * (walk @ vertices - vertices)
         vertices = vertices + mu * (walk @ vertices - vertices)
+    return vertices, faces
+
+
+@register("bilateral", iterations=3, radius=1.0, sigma_s=None)
+def bilateral(vertices, faces, *, rng, iterations, radius, sigma_s):
+    """Bilateral mesh denoising (Fleishman, Drori and Cohen-Or 2003): feature-preserving.
+
+    Each iteration moves every vertex ``v`` along its area-weighted normal ``n`` by the
+    weighted mean of its neighbours' heights ``h = n . (q - v)`` over the points ``q`` within
+    ``2 sigma_c`` of it, with weights ``exp(-t^2 / 2 sigma_c^2) exp(-h^2 / 2 sigma_s^2)``
+    (``t = |q - v|``): near neighbours count most, and so do those on the vertex's side of a
+    sharp edge, whose heights are small.
+
+    Parameters
+    ----------
+    iterations : int, default 3
+        Number of iterations, in [0, 100].
+    radius : float, default 1.0
+        ``sigma_c`` as a multiple of the mesh's mean edge length, in (0, 10].
+    sigma_s : float or None, default None
+        The height scale as a fraction of the bounding-box diagonal, in (0, 1]; None takes the
+        median over the vertices of the heights' standard deviation in their neighbourhood (the
+        paper takes it from a neighbourhood the user picks on a smooth part; most are smooth).
+    """
+    vertices, faces = _mesh(vertices, faces)
+    iterations = _check_range("iterations", iterations, 0, 100, integer=True)
+    radius = _check_range("radius", radius, 0, 10, low_open=True)
+    if sigma_s is not None:
+        sigma_s = _check_range("sigma_s", sigma_s, 0, 1, low_open=True) * _diagonal(vertices)
+    if len(faces) == 0 or iterations == 0:
+        return vertices, faces
+    edges, _, _ = _edges(faces, len(vertices))
+    sigma_c = radius * float(np.mean(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)))
+    if not sigma_c > 0:
+        return vertices, faces
+    for _ in range(iterations):
+        a, b, c = corners(vertices, faces)
+        normals = vertex_normals(cross(b - a, c - a), faces, len(vertices)).T
+        # Every ordered pair within 2 sigma_c, the vertex itself left out (its height is 0).
+        tree = scipy.spatial.cKDTree(vertices)
+        pairs = tree.sparse_distance_matrix(tree, 2.0 * sigma_c, output_type="ndarray")
+        i, j, t = pairs["i"], pairs["j"], pairs["v"]
+        keep = i != j
+        i, j, t = i[keep], j[keep], t[keep]
+        heights = np.einsum("ij,ij->i", normals[i], vertices[j] - vertices[i])
+        count = np.bincount(i, minlength=len(vertices))
+        scale = sigma_s
+        if scale is None:  # the heights' typical spread over a neighbourhood
+            mean = np.bincount(i, weights=heights, minlength=len(vertices)) / np.maximum(count, 1)
+            square = np.bincount(i, weights=heights**2, minlength=len(vertices)) / np.maximum(count, 1)
+            scale = float(np.median(np.sqrt(np.maximum(square - mean**2, 0.0))[count > 0]))
+        # Heights with no spread at all (a flat part) are weighed by closeness alone.
+        range_term = np.exp(-0.5 * (heights / scale) ** 2) if scale > 0 else 1.0
+        weights = np.exp(-0.5 * (t / sigma_c) ** 2) * range_term
+        total = np.bincount(i, weights=weights, minlength=len(vertices))
+        offset = np.bincount(i, weights=weights * heights, minlength=len(vertices))
+        moves = total > 0
+        vertices = vertices + normals * np.where(moves, offset / np.where(moves, total, 1.0), 0.0)[:, None]
     return vertices, faces
 
 

@@ -714,8 +714,8 @@ def trace(suspect, original, key, key_file, manifest, false_alarm, as_json):
 @friendly_errors
 def attack(input_path, output, spec, seed, force, allow_float32, as_json):
     """Attack IN and write it to -o OUT. SPEC is a chain such as 'simplify:0.5+noise:0.003' or
-    'noise amplitude=0.003 relative_to=max'. Attacks: noise, smooth, taubin, quantize,
-    similarity, reorder, subdivide, simplify, remesh, crop."""
+    'noise amplitude=0.003 relative_to=max'. Attacks: every registered one (an unknown name
+    lists them), e.g. noise, smooth, simplify, crop, affine, bilateral, meshlab_twostep."""
     from . import attacks, io, metrics
 
     text = _spec_text(spec)
