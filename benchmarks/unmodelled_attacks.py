@@ -58,6 +58,17 @@ GROUPS = {
     "twostep-variants": ["meshlab_twostep:iterations=1,normal_threshold=30,normal_steps=10,fit_steps=10",
                          "meshlab_twostep:iterations=3,normal_threshold=90,normal_steps=5,fit_steps=40",
                          "reorder+meshlab_twostep:1", "reorder+meshlab_twostep:3"],
+    # More of MeshLab's smoothers (none of them modelled by the fit's columns), each at MeshLab's
+    # defaults and at a stronger setting (the scale-dependent Laplacian also at a tenth of its
+    # default step: its defaults move bunny's vertices by 5 % of the diagonal), and the two
+    # two-step settings beside MeshLab's defaults.
+    "smoothing-wide": ["meshlab_hc_laplacian", "meshlab_hc_laplacian:10",
+                       "meshlab_scale_laplacian", "meshlab_scale_laplacian:10",
+                       "meshlab_scale_laplacian:iterations=3,delta=0.001",
+                       "meshlab_surface_preserving", "meshlab_surface_preserving:iterations=5,angle=5",
+                       "meshlab_depth", "meshlab_depth:10",
+                       "meshlab_twostep:iterations=1,normal_threshold=30,normal_steps=10,fit_steps=10",
+                       "meshlab_twostep:iterations=3,normal_threshold=90,normal_steps=5,fit_steps=40"],
     # Issue 15's smoothing target: the MeshLab rows the detector does not model.
     "issue15": ["meshlab_laplacian:10", "meshlab_twostep:1", "meshlab_twostep:3"],
     # The kept group's rows whose copies keep the connectivity and are fitted on the vertices (the only
@@ -124,13 +135,17 @@ def run(meshes, groups, trials, csv_path, mesh_dir, settings):
                     except Exception as error:  # a failing attack is a row, not a crash
                         print(f"{name} {spec}: {type(error).__name__}: {error}", flush=True)
                         continue
+                    try:
+                        # A map moves the copy away as a whole; its distortion is what is
+                        # left after the detector's registration undid it.
+                        attack_mrms = metrics.mrms(marked.vertices, original.faces,
+                                                   *(report.registered_suspect if spec.startswith(("affine", "similarity"))
+                                                     else (v, f)))
+                    except metrics.Unmeasurable:  # a filter that wrecked the mesh: the row still counts
+                        attack_mrms = float("nan")
                     row = {"mesh": name, "bits": bits, "level": params.get("level", ""),
                            "sections": params.get("sections", ""), "trial": trial, "attack": spec,
-                           # A map moves the copy away as a whole; its distortion is what is
-                           # left after the detector's registration undid it.
-                           "attack_mrms": metrics.mrms(marked.vertices, original.faces,
-                                                       *(report.registered_suspect if spec.startswith(("affine", "similarity"))
-                                                         else (v, f))),
+                           "attack_mrms": attack_mrms,
                            "ber": report.ber, "correlation": report.correlation,
                            "log10_p": log10(report.p_false_positive),
                            "detected": report.detected, "polarity": report.polarity or "",

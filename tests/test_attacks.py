@@ -29,6 +29,10 @@ SPECS = [
     "meshlab_laplacian",
     "meshlab_twostep:1",
     "meshlab_taubin",
+    "meshlab_hc_laplacian",
+    "meshlab_scale_laplacian",
+    "meshlab_surface_preserving",
+    "meshlab_depth:viewpoint=0,0,5",
     "isosurface:24",
     "poisson:6",
 ]
@@ -380,6 +384,61 @@ def test_meshlab_two_step_smoothing_keeps_the_faces_of_a_box_flat_where_laplacia
     assert np.array_equal(smoothed_faces, faces) and np.array_equal(smoothed[-1], vertices[-1])
     assert off_the_planes(smoothed) < 0.7 * off_the_planes(noisy)
     assert off_the_planes(attacks.apply("meshlab_laplacian:10", noisy, faces)[0]) > off_the_planes(noisy)
+
+
+@pytest.mark.parametrize("spec", ["meshlab_hc_laplacian:3", "meshlab_scale_laplacian"])
+def test_meshlab_hc_and_scale_dependent_laplacians_reduce_roughness_and_keep_connectivity(spec):
+    vertices, faces = sphere(4)
+    noisy, _ = attacks.apply("noise:0.01", vertices, faces, seed=1)
+    smoothed, smoothed_faces = attacks.apply(spec, noisy, faces)
+    assert np.array_equal(smoothed_faces, faces)
+    assert roughness(smoothed) < 0.7 * roughness(noisy)
+
+
+def test_meshlab_hc_laplacian_is_not_the_plain_laplacian():
+    """HC corrects each uniform step towards the previous positions: another operator (on a unit
+    sphere both shrink by about 1 % a step, measured, but the moves differ)."""
+    vertices, faces = sphere(3)
+    noisy, _ = attacks.apply("noise:0.01", vertices, faces, seed=3)
+    hc = attacks.apply("meshlab_hc_laplacian", noisy, faces)[0] - noisy
+    plain = attacks.apply("meshlab_laplacian:1,cotangent=false", noisy, faces)[0] - noisy
+    assert np.linalg.norm(hc - plain) > 0.1 * np.linalg.norm(plain)
+
+
+def test_meshlab_hc_laplacian_runs_the_filter_as_often_as_asked():
+    vertices, faces = sphere(3)
+    noisy, _ = attacks.apply("noise:0.01", vertices, faces, seed=3)
+    once = attacks.apply("meshlab_hc_laplacian", noisy, faces)[0]
+    twice = attacks.apply("meshlab_hc_laplacian:2", noisy, faces)[0]
+    assert np.allclose(attacks.apply("meshlab_hc_laplacian", once, faces)[0], twice)
+    assert not np.allclose(once, twice)
+
+
+def test_meshlab_surface_preserving_laplacian_moves_more_with_a_larger_angle():
+    """Feature-preserving: at MeshLab's 0.5 degrees a noisy sphere's vertices mostly stay, at
+    30 degrees they are smoothed; the connectivity and unreferenced vertices are kept."""
+    vertices, faces = sphere(4)
+    vertices = np.vstack([vertices, [[5.0, 5.0, 5.0]]])  # unreferenced
+    noisy, _ = attacks.apply("noise:0.01", vertices, faces, seed=1)
+    noisy[-1] = vertices[-1]
+    small, small_faces = attacks.apply("meshlab_surface_preserving", noisy, faces)
+    large, _ = attacks.apply("meshlab_surface_preserving:iterations=3,angle=30", noisy, faces)
+    assert np.array_equal(small_faces, faces) and np.array_equal(small[-1], vertices[-1])
+    assert np.abs(large - noisy).sum() > 3 * np.abs(small - noisy).sum()
+    assert roughness(large[:-1]) < 0.7 * roughness(noisy[:-1])
+
+
+def test_meshlab_depth_smoothing_moves_vertices_only_along_the_lines_of_sight():
+    vertices, faces = sphere(4)
+    noisy, _ = attacks.apply("noise:0.01", vertices, faces, seed=1)
+    viewpoint = np.array([0.0, 0.0, 5.0])
+    smoothed, smoothed_faces = attacks.apply("meshlab_depth:viewpoint=0,0,5", noisy, faces)
+    assert np.array_equal(smoothed_faces, faces)
+    moves, sight = smoothed - noisy, noisy - viewpoint
+    sight /= np.linalg.norm(sight, axis=1, keepdims=True)
+    assert np.linalg.norm(moves, axis=1).max() > 1e-3
+    assert np.linalg.norm(np.cross(moves, sight), axis=1).max() < 1e-6 * max(1.0, np.abs(moves).max())
+    assert roughness(smoothed) < roughness(noisy)
 
 
 @pytest.mark.parametrize("spec, tolerance", [("isosurface:32", 0.01), ("poisson:7", 0.01)])

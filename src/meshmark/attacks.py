@@ -19,8 +19,10 @@ a spec string, e.g. ``"simplify:ratio=0.5+noise:amplitude=0.003"`` (see :func:`p
 run with :func:`apply`. The same seed always gives the same result.
 
 Which attacks use pymeshlab: ``subdivide`` with ``method="loop"``, ``simplify`` (quadric edge
-collapse) and ``remesh`` (isotropic explicit remeshing). All the others are implemented here
-with numpy / scipy, including midpoint and sqrt(3) subdivision.
+collapse), ``remesh`` (isotropic explicit remeshing), ``poisson`` and the ``meshlab_*`` smoothers
+(Laplacian, Taubin, two-step, HC Laplacian, scale-dependent and surface-preserving Laplacian,
+depth smoothing). All the others are implemented here with numpy / scipy, including midpoint and
+sqrt(3) subdivision.
 """
 from __future__ import annotations
 
@@ -361,14 +363,18 @@ def _edges(faces, n):
 
 
 def _meshlab(vertices, faces, filter_name, **arguments):
-    """Run one pymeshlab filter on the mesh and read the result back as float64 / int64."""
+    """Run one pymeshlab filter (or each of a list of them in turn) on the mesh and read the
+    result back as float64 / int64."""
     meshset = pymeshlab.MeshSet()
     meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
-    try:
-        getattr(meshset, filter_name)(**arguments)
-    except pymeshlab.PyMeshLabException as error:
-        detail = " ".join(str(error).split())  # MeshLab's messages span lines; ours are one line
-        raise MeshmarkError(f"pymeshlab {filter_name} failed: {detail}") from None
+    # A list of filter names runs each in turn with the same arguments (a filter without a
+    # step count, run several times).
+    for name in [filter_name] if isinstance(filter_name, str) else filter_name:
+        try:
+            getattr(meshset, name)(**arguments)
+        except pymeshlab.PyMeshLabException as error:
+            detail = " ".join(str(error).split())  # MeshLab's messages span lines; ours are one line
+            raise MeshmarkError(f"pymeshlab {name} failed: {detail}") from None
     result = meshset.current_mesh()
     return (
         np.ascontiguousarray(result.vertex_matrix(), dtype=np.float64),
@@ -785,7 +791,8 @@ def _meshlab_moving(vertices, faces, filter_name, **arguments):
     index[used] = np.arange(len(used))
     moved, moved_faces = _meshlab(vertices[used], index[faces], filter_name, **arguments)
     if len(moved) != len(used) or not np.array_equal(moved_faces, index[faces]):
-        raise MeshmarkError(f"pymeshlab {filter_name} changed the connectivity")
+        raise MeshmarkError(f"pymeshlab {filter_name if isinstance(filter_name, str) else filter_name[0]} "
+                            f"changed the connectivity")
     out = vertices.copy()
     out[used] = moved
     return out, faces
@@ -852,6 +859,91 @@ def meshlab_taubin(vertices, faces, *, rng, iterations, lam, mu):
     if mu == 0:
         raise ParameterError("mu must be in [-1, 0), got 0")
     return _meshlab_moving(vertices, faces, "apply_coord_taubin_smoothing", lambda_=lam, mu=mu, stepsmoothnum=iterations)
+
+
+@register("meshlab_hc_laplacian", iterations=1)
+def meshlab_hc_laplacian(vertices, faces, *, rng, iterations):
+    """MeshLab's HC Laplacian smoothing (``apply_coord_hc_laplacian_smoothing``; Vollmer, Mencl
+    and Mueller 1999): a uniform Laplacian step, then a correction that pushes each vertex back
+    by a blend of its own and its neighbours' moves away from the previous positions.
+
+    Parameters
+    ----------
+    iterations : int, default 1
+        How many times the filter runs, in [1, 1000] (MeshLab's filter has no parameter and makes
+        one step; its default is one run).
+    """
+    vertices, faces = _mesh(vertices, faces)
+    iterations = _check_range("iterations", iterations, 1, 1000, integer=True)
+    return _meshlab_moving(vertices, faces, ["apply_coord_hc_laplacian_smoothing"] * iterations)
+
+
+@register("meshlab_scale_laplacian", iterations=3, delta=0.01)
+def meshlab_scale_laplacian(vertices, faces, *, rng, iterations, delta):
+    """MeshLab's scale-dependent Laplacian smoothing
+    (``apply_coord_laplacian_smoothing_scale_dependent``; Fujiwara's weights, the inverse edge
+    lengths): each step moves a vertex towards that weighted mean, scaled by ``delta``; it also
+    moves vertices along the surface, which evens their spacing.
+
+    Parameters
+    ----------
+    iterations : int, default 3
+        Smoothing steps, in [1, 1000] (MeshLab's default is 3).
+    delta : float, default 0.01
+        The step, as a fraction of the bounding-box diagonal, in (0, 1] (MeshLab's default is 1 %).
+    """
+    vertices, faces = _mesh(vertices, faces)
+    iterations = _check_range("iterations", iterations, 1, 1000, integer=True)
+    delta = _check_range("delta", delta, 0, 1, low_open=True)
+    return _meshlab_moving(vertices, faces, "apply_coord_laplacian_smoothing_scale_dependent",
+                           stepsmoothnum=iterations, delta=pymeshlab.PercentageValue(100 * delta))
+
+
+@register("meshlab_surface_preserving", iterations=1, angle=0.5)
+def meshlab_surface_preserving(vertices, faces, *, rng, iterations, angle):
+    """MeshLab's surface-preserving Laplacian smoothing
+    (``apply_coord_laplacian_smoothing_surface_preserving``): a vertex is moved towards its
+    neighbours' mean only where that turns the normals of its faces by less than ``angle``
+    degrees, so nearly flat parts are smoothed and curved ones kept (feature-preserving,
+    non-linear).
+
+    Parameters
+    ----------
+    iterations : int, default 1
+        Smoothing steps, in [1, 1000] (MeshLab's default is 1).
+    angle : float, default 0.5
+        Degrees, in (0, 180] (MeshLab's default is 0.5).
+    """
+    vertices, faces = _mesh(vertices, faces)
+    iterations = _check_range("iterations", iterations, 1, 1000, integer=True)
+    angle = _check_range("angle", angle, 0, 180, low_open=True)
+    return _meshlab_moving(vertices, faces, "apply_coord_laplacian_smoothing_surface_preserving",
+                           iterations=iterations, angledeg=angle)
+
+
+@register("meshlab_depth", iterations=3, viewpoint=None, delta=1.0)
+def meshlab_depth(vertices, faces, *, rng, iterations, viewpoint, delta):
+    """MeshLab's depth smoothing (``apply_coord_depth_smoothing``): a Laplacian whose moves are
+    kept only along the lines of sight from ``viewpoint`` (as a range scan's noise lies along
+    them), each at most ``delta``.
+
+    Parameters
+    ----------
+    iterations : int, default 3
+        Smoothing steps, in [1, 1000] (MeshLab's default is 3).
+    viewpoint : 3 floats, optional
+        The point the mesh is seen from, in its own coordinates (MeshLab's default, and the
+        default here, is the origin).
+    delta : float, default 1
+        The largest move of a step, as a fraction of the bounding-box diagonal, in (0, 1]
+        (MeshLab's default is 100 %).
+    """
+    vertices, faces = _mesh(vertices, faces)
+    iterations = _check_range("iterations", iterations, 1, 1000, integer=True)
+    viewpoint = np.zeros(3) if viewpoint is None else _check_vector("viewpoint", viewpoint)
+    delta = _check_range("delta", delta, 0, 1, low_open=True)
+    return _meshlab_moving(vertices, faces, "apply_coord_depth_smoothing", stepsmoothnum=iterations,
+                           viewpoint=viewpoint, delta=pymeshlab.PercentageValue(100 * delta))
 
 
 @register("isosurface", resolution=128)
