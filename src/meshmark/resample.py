@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .correspondence import Triangles
 from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from ._threads import lower_priority, on_threads
@@ -145,7 +146,16 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     started = time.perf_counter()
     readable = readable_vertices(layout) if readable is None else readable
     readable_done = time.perf_counter()  # counted as resampling, not smoothing
-    same_connectivity = len(suspect_vertices) == layout.n and same_array(np.asarray(suspect_faces), layout.faces)
+    suspect_faces = np.asarray(suspect_faces)
+    same_order = len(suspect_vertices) == layout.n and same_array(suspect_faces, layout.faces)
+    # The original's triangles stored in another order (a renumbered copy put back into the
+    # original's vertex order, ``suspect.py``) are its connectivity too.
+    same_connectivity = same_order or (len(suspect_vertices) == layout.n and suspect_faces.shape == layout.faces.shape
+                                       and _layout_triangles(layout).equals(suspect_faces))
+    # The two-step smoother's output depends on the face order: its columns in the suspect's, made
+    # (once) only if a fit asks for them.
+    two_step_columns = (lambda: _layout_two_step(layout)) if same_order else _Once().get_later(
+        "two_step", lambda: two_step_changes(layout.vertices, suspect_faces))
     # Smoothing moves the original far more than the mark: what a fit of the original's own
     # smoothings explains is taken out, exactly on the vertices when the suspect keeps the
     # connectivity, else along the rays after resampling (shares of the change, by stage).
@@ -153,7 +163,7 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     if same_connectivity and options.cancel_on_vertices:
         fit = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces, walks=lambda: _layout_walks(layout),
                                step=layout.first_step, remade=lambda: _layout_remade(layout),
-                               two_step=lambda: _layout_two_step(layout))
+                               two_step=two_step_columns)
         if fit.applied:
             suspect_vertices, cancelled["vertices"], two_step = fit.vertices, fit.explained, fit.two_step
     smoothed = time.perf_counter()
@@ -193,7 +203,7 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
                              # After a fit on the vertices (a smoother that kept the connectivity)
                              # the rays read what it left with the non-linear smoothers' columns
                              # that fit held.
-                             remade=(lambda: _layout_remade(layout) + (_layout_two_step(layout) if two_step else []))
+                             remade=(lambda: _layout_remade(layout) + (two_step_columns() if two_step else []))
                              if "vertices" in cancelled else (),
                              # A copy the vertex fit found smoothed gets every power at once; one of
                              # another connectivity only as deep as its change asks.
@@ -291,6 +301,11 @@ def _layout_two_step(layout):
     return _made_once(layout).get("two_step", lambda: two_step_changes(layout.vertices, layout.faces))
 
 
+def _layout_triangles(layout):
+    """The layout's faces as :class:`meshmark.correspondence.Triangles`, made once."""
+    return _made_once(layout).get("triangles", lambda: Triangles(layout.faces, layout.n))
+
+
 def _walks_of(layout):
     # Not through the cached property: Python 3.11 locks one while it is computed, so a thread
     # could not build the walks while another builds them ahead.
@@ -311,6 +326,10 @@ class _Once:
     def __init__(self):
         self._lock = threading.Lock()
         self._made = {}
+
+    def get_later(self, name, make):
+        """A callable that gets ``name`` (:meth:`get`) when called."""
+        return lambda: self.get(name, make)
 
     def get(self, name, make, wait=True):
         while True:

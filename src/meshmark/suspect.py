@@ -4,7 +4,11 @@ of non-blind detection (DESIGN.md detection step 1).
 The suspect is registered onto the original (similarity transform, ``registration.py``). A copy
 with the file's own connectivity while the original has duplicate vertices (UV seams, STL soups)
 is registered on the file's mesh, its smoothing fitted there (a smoothing opens seams the welded
-mesh does not have), and it is then welded as the original was.
+mesh does not have), and it is then welded as the original was. A copy whose triangles are the
+original's with the vertices renumbered and the faces stored in another order (what many file
+converters write) is put back into the original's vertex order once registered
+(``correspondence.py``), its faces kept in its own order (the two-step smoother's output
+depends on it).
 """
 from __future__ import annotations
 
@@ -12,8 +16,9 @@ import numpy as np
 
 from .affine import fit_affine
 from .geometry import Welded, same_array
+from .correspondence import match_vertices
 from .registration import register, shared_targets
-from .smoothing import cancel_smoothing
+from .smoothing import cancel_smoothing, two_step_changes
 
 def no_registration():
     """The registration report of a suspect read as it is (a fresh dict each time)."""
@@ -93,9 +98,52 @@ def suspect_poses(suspect_vertices, suspect_faces, original_vertices, original_f
                       "similarity_rms": float(affine.similarity_rms), "overlap": float(reg.overlap)}
             poses = [(suspect_vertices, suspect_faces, report)]
     if not seamed:
+        # Renumbered copies of the welded original (each pose on its own), or of the file's seamed
+        # mesh (every pose, then read as a seamed copy below).
+        poses, matched = _in_original_order(poses, *reference)
+        if not matched and len(welded.vertices) < len(original_vertices):
+            renumbered, matched = _in_original_order(poses, original_vertices, original_faces)
+            if matched == len(poses):
+                poses, seamed = renumbered, True
+    if not seamed:
         return [(vertices, faces, report, None) for vertices, faces, report in poses]
     out = []
     for vertices, faces, report in poses:
-        fit = cancel_smoothing(vertices, original_vertices, original_faces)
+        # The file's faces in the suspect's own order, when renumbered: the two-step columns in that order.
+        two_step = None if faces is original_faces else lambda faces=faces: two_step_changes(original_vertices, faces)
+        fit = cancel_smoothing(vertices, original_vertices, original_faces, two_step=two_step)
         out.append((welded.merge(fit.vertices), welded.faces, report, fit.explained if fit.applied else None))
     return out
+
+
+def _in_original_order(poses, reference_vertices, reference_faces):
+    """The poses, each put into the reference's vertex order when it is the reference's triangles
+    renumbered (:func:`meshmark.correspondence.match_vertices`), its faces renamed in its own order
+    (the reference's own array when that is its order), and how many were."""
+    wanted = [len(vertices) == len(reference_vertices) and np.shape(faces) == np.shape(reference_faces)
+              and not (faces is reference_faces or same_array(faces, reference_faces)) for vertices, faces, _ in poses]
+    if not any(wanted):
+        return poses, 0
+    from scipy.spatial import cKDTree
+
+    from .correspondence import Triangles
+
+    triangles, trees = Triangles(reference_faces, len(reference_vertices)), []
+
+    def tree():  # made once, and only for a pose whose vertices were renumbered
+        if not trees:
+            trees.append(cKDTree(reference_vertices, balanced_tree=False, compact_nodes=False))
+        return trees[0]
+
+    out, matched = [], 0
+    for pose, want in zip(poses, wanted):
+        vertices, faces, report = pose
+        match = match_vertices(vertices, faces, reference_vertices, reference_faces, reference=triangles,
+                               tree=tree) if want else None
+        if match is None:
+            out.append(pose)
+            continue
+        faces = reference_faces if same_array(match.faces, reference_faces) else match.faces
+        out.append((np.asarray(vertices)[match.order], faces, {**report, "renumbered": not match.identity}))
+        matched += 1
+    return out, matched
