@@ -9,6 +9,7 @@ from meshmark import attacks, statistics
 from meshmark.keys import Key
 from meshmark.modulation import slot_assignment
 from meshmark.resample import DetectorOptions, noise_weights, readable_vertices, resample
+from meshmark.smoothing import two_step_smoothing
 
 PEAK = 1e-3  # the watermark's largest displacement / diagonal, as a record would say
 RAW = DetectorOptions(cancel_on_vertices=False, cancel_along_rays=False)
@@ -48,7 +49,8 @@ def test_a_suspect_moved_radially_by_a_constant_deviates_by_that_constant(blob, 
     vertices, faces, layout = blob
     shift = 1e-4 * layout.diagonal
     suspect = vertices + shift * layout.rays
-    # Reordered faces are another connectivity to the detector: the rays are cast, not fanned.
+    # The original's triangles stored in another order are its connectivity too (fanned, like
+    # the same faces).
     suspect_faces = faces if connectivity == "same faces" else faces[::-1]
     # The smoothing fits are off: a uniform inflation is what they are built to explain away.
     result = resample(suspect, suspect_faces, layout, PEAK, options=RAW)
@@ -213,3 +215,25 @@ def test_parts_made_once_are_waited_for_taken_over_and_made_again_when_stopped()
     assert once.get("c", slow(6, 0.0)) == 6  # its maker stopped: made here
     ahead.join()
     assert made == [1, 3, 6]
+
+
+@pytest.mark.parametrize("steps", [1, 3])
+def test_the_two_step_columns_follow_the_suspects_face_order(blob, steps):
+    """A marked copy whose faces were stored in another order and then two-step smoothed (the
+    smoother's output depends on the face order), in the original's vertex order: it is fitted on
+    the vertices, and with the two-step columns made in its own face order the fit explains
+    nearly all of the change and leaves the mark, far better than with the original's order."""
+    vertices, faces, layout = blob
+    rng = np.random.default_rng(3)
+    mark = 2e-4 * layout.diagonal * rng.choice([-1.0, 1.0], size=len(vertices))
+    shuffled = faces[rng.permutation(len(faces))]
+    smoothed = two_step_smoothing(vertices + mark[:, None] * layout.rays, shuffled, steps=steps)
+    own = resample(smoothed, shuffled, layout, PEAK)
+    original_order = resample(smoothed, faces, layout, PEAK)
+    assert own.cancelled["vertices"] >= 0.95 and original_order.cancelled["vertices"] <= 0.5
+
+    def correlation(sample):
+        known = sample.valid
+        return np.corrcoef(sample.deviation[known], mark[known])[0, 1]
+
+    assert correlation(own) >= correlation(original_order) + 0.1

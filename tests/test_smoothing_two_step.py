@@ -152,3 +152,17 @@ def test_the_two_step_columns_are_made_only_for_a_suspect_the_rest_leaves_far_fr
     assert not made
     smoothed, _ = attacks.apply("meshlab_twostep:1", original, faces, seed=0)
     assert cancel_smoothing(smoothed, original, faces, two_step=two_step).two_step and made == [True]
+
+
+def test_faces_turned_over_all_alike_give_the_same_smoothing_but_some_turned_over_another(bumpy):
+    """The winding enters only through the sign of each face normal: every face turned over
+    changes nothing (each normal and its neighbours' flip together), some turned over change the
+    smoothing by about its size (their cosines with their neighbours change sign). The detector
+    makes its columns from the suspect's faces as stored, winding included."""
+    vertices, faces = bumpy
+    smoothed = two_step_smoothing(vertices, faces)
+    change = _rms(smoothed - vertices)
+    assert _rms(two_step_smoothing(vertices, faces[:, ::-1]) - smoothed) <= 1e-10 * change
+    some = faces.copy()
+    some[::2] = some[::2, ::-1]
+    assert _rms(two_step_smoothing(vertices, some) - smoothed) >= 0.3 * change

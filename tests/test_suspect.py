@@ -105,3 +105,30 @@ def test_reports_without_registration_do_not_share_state(blob):
     first["translation"][0] = 99.0  # a caller editing its own report
     second = prepare_suspect(vertices, faces, vertices, faces, registration=False)[2]
     assert second["translation"] == [0.0, 0.0, 0.0]
+
+
+def _renumbered(vertices, faces, seed=0):
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(vertices))  # suspect vertex i is original vertex order[i]
+    return vertices[order], np.argsort(order)[faces][rng.permutation(len(faces))], order
+
+
+def test_a_renumbered_copy_comes_back_in_the_original_vertex_order_with_its_own_face_order(blob):
+    vertices, faces = blob
+    suspect, suspect_faces, order = _renumbered(vertices, faces)
+    moved, moved_faces, report, _ = prepare_suspect(MOVE.apply(suspect), suspect_faces, vertices, faces)
+    assert report["renumbered"] is True
+    assert np.max(np.abs(moved - vertices)) <= 1e-9 * bbox_diagonal(vertices)
+    # The suspect's faces in its own storage order, named by original vertices.
+    np.testing.assert_array_equal(moved_faces, order[suspect_faces])
+
+
+def test_a_copy_of_another_connectivity_with_the_same_counts_keeps_its_own_numbering(blob):
+    vertices, faces = blob
+    suspect, suspect_faces, _ = _renumbered(vertices, faces)
+    suspect_faces = suspect_faces.copy()
+    suspect_faces[0, 2] = (suspect_faces[0, 2] + 1) % len(vertices)  # one face changed
+    moved, moved_faces, report, _ = prepare_suspect(suspect, suspect_faces, vertices, faces)
+    assert "renumbered" not in report
+    assert moved_faces is suspect_faces or np.array_equal(moved_faces, suspect_faces)
+    assert np.max(np.abs(moved - suspect)) <= 1e-9 * bbox_diagonal(vertices)
