@@ -32,6 +32,8 @@ PROBE_FACES = 1_000
 PROBE_SHARE = 0.5
 # Rounds of setting unset vertices from their neighbours, at most.
 MAX_ROUNDS = 1_000
+# Queries of more faces than this are sorted first.
+_SORT_QUERIES = 10_000
 # Rings of faces unset around the wrong vertices: one repair with each, at most.
 REPAIR_RINGS = (1, 2, 4)
 
@@ -101,10 +103,14 @@ class Triangles:
         keys = self.keys_of(faces, reverse)
         if not oriented:
             keys &= ~1  # the first of the two keys a triangle can have
-        where = np.minimum(np.searchsorted(self.keys, keys), max(self.count - 1, 0))
         if not self.count:
             return np.zeros(len(keys), dtype=bool)
-        found = self.keys[where]
+        # Sorted queries walk the sorted keys in step: several times faster than random ones on
+        # a million faces (the search starts from the last one's place).
+        order = np.argsort(keys) if len(keys) > _SORT_QUERIES else slice(None)
+        where = np.minimum(np.searchsorted(self.keys, keys[order]), self.count - 1)
+        found = np.empty_like(keys)
+        found[order] = self.keys[where]
         return (keys >= 0) & ((found == keys) if oriented else ((found >> 1) == (keys >> 1)))
 
     def equals(self, faces, oriented=False, reverse=False):
@@ -237,14 +243,14 @@ def _repaired(nearest, faces, reference_faces, reference, vertices, reference_ve
     # checks them, and their nearest neighbours may be any vertex of the surface.
     loose = np.bincount(faces.ravel(), minlength=n) == 0
     assigned[loose] = -1
-    opposite = None
+    wrong = ~reference.contains(assigned[faces], reverse=reverse)
     for rings in REPAIR_RINGS:
-        wrong = ~reference.contains(assigned[faces], reverse=reverse)
-        used = assigned[~loose]
-        twice = np.bincount(used, minlength=n) > 1
+        in_faces = np.flatnonzero(~loose)
+        used = assigned[in_faces]
+        twice = np.bincount(used[used >= 0], minlength=n) > 1
         bad = np.zeros(n, dtype=bool)
         bad[faces[wrong].ravel()] = True
-        bad[np.flatnonzero(~loose)[twice[used]]] = True
+        bad[in_faces[(used >= 0) & twice[np.maximum(used, 0)]]] = True
         if not bad.any() and not (assigned < 0).any():
             return assigned
         if not bad.any():
@@ -254,12 +260,18 @@ def _repaired(nearest, faces, reference_faces, reference, vertices, reference_ve
         for _ in range(rings):
             bad[faces[bad[faces].any(axis=1)].ravel()] = True
         assigned[bad] = -1
-        opposite = opposite or _Opposites(reference_faces, n)
+        # Only a free reference vertex (taken by no set vertex) can be an unset vertex's match:
+        # the faces without one can give none, and the table is made of the others alone.
+        free = np.ones(n, dtype=bool)
+        free[assigned[assigned >= 0]] = False
+        opposite = _Opposites(reference_faces[free[reference_faces].any(axis=1)], n)
         _spread(assigned, faces, opposite, vertices, reference_vertices)
-        if (assigned[~loose] < 0).any():
-            return None
+        # Only the faces of the vertices set again can have changed (a face with a vertex left
+        # unset maps onto none: it is unset again, with a wider ring).
+        touched = bad[faces].any(axis=1)
+        wrong[touched] = ~reference.contains(assigned[faces[touched]], reverse=reverse)
     else:
-        if (~reference.contains(assigned[faces], reverse=reverse)).any():
+        if wrong.any():
             return None
     if (assigned < 0).any():
         # Vertices in no face: the free reference vertices, by distance (nothing checks these;
@@ -361,7 +373,7 @@ def _without_conflicts(vertex, candidate, distance):
 
 
 class _Opposites:
-    """The reference vertices opposite each edge (two on a manifold edge, one on a boundary)."""
+    """The vertices opposite each edge in some faces (two on a manifold edge, one on a boundary)."""
 
     def __init__(self, faces, n):
         self.n = n
@@ -374,8 +386,8 @@ class _Opposites:
         self.opposite = np.concatenate([c, a, b])[order]
 
     def of(self, a, b):
-        """The first two vertices opposite each edge (a, b), -1 where there are fewer; an edge with
-        more (non-manifold) gives -1 twice, so nothing is set across it."""
+        """The first two vertices opposite each edge (a, b) in these faces, -1 where there are
+        fewer; an edge with more (non-manifold) gives -1 twice, so nothing is set across it."""
         keys = np.minimum(a, b) * self.n + np.maximum(a, b)
         low = np.searchsorted(self.keys, keys, side="left")
         high = np.searchsorted(self.keys, keys, side="right")
@@ -388,11 +400,12 @@ class _Opposites:
 
 def _orientation(faces):
     """Per face, read from its smallest corner on: whether the next corner is smaller than the
-    last one (the same for a face and its rotations, the other for the face turned over)."""
+    last one (the same for a face and its rotations, the other for the face turned over). Of
+    three distinct corners read in a cycle, two steps go up on one way round, one on the other."""
     faces = np.asarray(faces, dtype=np.int64)
-    first = np.argmin(faces, axis=1)
-    index = np.arange(len(faces))
-    return (faces[index, (first + 1) % 3] < faces[index, (first + 2) % 3]).astype(np.int64)
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    ups = (a < b).astype(np.int64) + (b < c) + (c < a)
+    return (ups == 2).astype(np.int64)
 
 
 def _sorted_rows(faces):
