@@ -132,3 +132,21 @@ def test_a_copy_of_another_connectivity_with_the_same_counts_keeps_its_own_numbe
     assert "renumbered" not in report
     assert moved_faces is suspect_faces or np.array_equal(moved_faces, suspect_faces)
     assert np.max(np.abs(moved - suspect)) <= 1e-9 * bbox_diagonal(vertices)
+
+
+def test_a_renumbered_copy_of_a_seamed_original_is_read_on_the_files_mesh_and_welded():
+    """teapot.obj has UV seams (3644 file vertices, 3241 welded): a renumbered copy of the file
+    is matched on the file's mesh (the seam copies share positions: the faces tell them apart)
+    and welded as a copy with the file's own connectivity is."""
+    from meshmark import attacks
+    from meshmark.io import load_mesh
+
+    from .meshes import shared_mesh_path
+
+    mesh = load_mesh(shared_mesh_path("teapot.obj"))
+    welded = Welded.of(mesh.vertices, mesh.faces)
+    assert len(welded.vertices) < len(mesh.vertices)
+    suspect, suspect_faces = attacks.apply("reorder", mesh.vertices, mesh.faces, seed=0)
+    vertices, faces, report, _ = prepare_suspect(suspect, suspect_faces, mesh.vertices, mesh.faces, welded)
+    assert report["renumbered"] is True and faces is welded.faces
+    assert np.max(np.abs(vertices - welded.vertices)) <= 1e-12 * bbox_diagonal(welded.vertices)
