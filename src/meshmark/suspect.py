@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from .affine import fit_affine
+from .correspondence import Triangles, match_vertices
 from .geometry import Welded, same_array
-from .correspondence import match_vertices
 from .registration import register, shared_targets
 from .smoothing import cancel_smoothing, two_step_changes
 
@@ -110,7 +110,8 @@ def suspect_poses(suspect_vertices, suspect_faces, original_vertices, original_f
     out = []
     for vertices, faces, report in poses:
         # The file's faces in the suspect's own order, when renumbered: the two-step columns in that order.
-        two_step = None if faces is original_faces else lambda faces=faces: two_step_changes(original_vertices, faces)
+        two_step = (None if same_array(faces, original_faces)
+                    else lambda faces=faces: two_step_changes(original_vertices, faces))
         fit = cancel_smoothing(vertices, original_vertices, original_faces, two_step=two_step)
         out.append((welded.merge(fit.vertices), welded.faces, report, fit.explained if fit.applied else None))
     return out
@@ -124,9 +125,7 @@ def _in_original_order(poses, reference_vertices, reference_faces):
               and not (faces is reference_faces or same_array(faces, reference_faces)) for vertices, faces, _ in poses]
     if not any(wanted):
         return poses, 0
-    from scipy.spatial import cKDTree
-
-    from .correspondence import Triangles
+    from scipy.spatial import cKDTree  # loaded when a copy may be renumbered
 
     triangles, trees = Triangles(reference_faces, len(reference_vertices)), []
 
