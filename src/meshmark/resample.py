@@ -152,6 +152,12 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     # original's vertex order, ``suspect.py``) are its connectivity too.
     same_connectivity = same_order or (len(suspect_vertices) == layout.n and suspect_faces.shape == layout.faces.shape
                                        and _layout_triangles(layout).equals(suspect_faces))
+    if same_connectivity and not same_order:
+        # Fields made in case for another connectivity (api.detect starts them for any other face
+        # array): this copy is read on its vertices, and they would only take a core from that fit.
+        ahead = layout.__dict__.get("_fields_stop")
+        if ahead is not None:
+            ahead.set()
     # The two-step smoother's output depends on the face order: its columns in the suspect's, made
     # (once) only if a fit asks for them.
     two_step_columns = (lambda: _layout_two_step(layout)) if same_order else _Once().get_later(
