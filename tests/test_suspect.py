@@ -105,3 +105,48 @@ def test_reports_without_registration_do_not_share_state(blob):
     first["translation"][0] = 99.0  # a caller editing its own report
     second = prepare_suspect(vertices, faces, vertices, faces, registration=False)[2]
     assert second["translation"] == [0.0, 0.0, 0.0]
+
+
+def _renumbered(vertices, faces, seed=0):
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(vertices))  # suspect vertex i is original vertex order[i]
+    return vertices[order], np.argsort(order)[faces][rng.permutation(len(faces))], order
+
+
+def test_a_renumbered_copy_comes_back_in_the_original_vertex_order_with_its_own_face_order(blob):
+    vertices, faces = blob
+    suspect, suspect_faces, order = _renumbered(vertices, faces)
+    moved, moved_faces, report, _ = prepare_suspect(MOVE.apply(suspect), suspect_faces, vertices, faces)
+    assert report["renumbered"] is True
+    assert np.max(np.abs(moved - vertices)) <= 1e-9 * bbox_diagonal(vertices)
+    # The suspect's faces in its own storage order, named by original vertices.
+    np.testing.assert_array_equal(moved_faces, order[suspect_faces])
+
+
+def test_a_copy_of_another_connectivity_with_the_same_counts_keeps_its_own_numbering(blob):
+    vertices, faces = blob
+    suspect, suspect_faces, _ = _renumbered(vertices, faces)
+    suspect_faces = suspect_faces.copy()
+    suspect_faces[0, 2] = (suspect_faces[0, 2] + 1) % len(vertices)  # one face changed
+    moved, moved_faces, report, _ = prepare_suspect(suspect, suspect_faces, vertices, faces)
+    assert "renumbered" not in report
+    assert moved_faces is suspect_faces or np.array_equal(moved_faces, suspect_faces)
+    assert np.max(np.abs(moved - suspect)) <= 1e-9 * bbox_diagonal(vertices)
+
+
+def test_a_renumbered_copy_of_a_seamed_original_is_read_on_the_files_mesh_and_welded():
+    """teapot.obj has UV seams (3644 file vertices, 3241 welded): a renumbered copy of the file
+    is matched on the file's mesh (the seam copies share positions: the faces tell them apart)
+    and welded as a copy with the file's own connectivity is."""
+    from meshmark import attacks
+    from meshmark.io import load_mesh
+
+    from .meshes import shared_mesh_path
+
+    mesh = load_mesh(shared_mesh_path("teapot.obj"))
+    welded = Welded.of(mesh.vertices, mesh.faces)
+    assert len(welded.vertices) < len(mesh.vertices)
+    suspect, suspect_faces = attacks.apply("reorder", mesh.vertices, mesh.faces, seed=0)
+    vertices, faces, report, _ = prepare_suspect(suspect, suspect_faces, mesh.vertices, mesh.faces, welded)
+    assert report["renumbered"] is True and faces is welded.faces
+    assert np.max(np.abs(vertices - welded.vertices)) <= 1e-12 * bbox_diagonal(welded.vertices)
