@@ -1,6 +1,7 @@
 """Ideas for smoothing the detector does not model, measured against MeshLab's filters (issue 15).
 
-Run: python benchmarks/smoothing_ideas.py --idea {none,nonlazy,regions,adaptive} [--mesh bunny.obj]
+Run: python benchmarks/smoothing_ideas.py --idea {none,nonlazy,regions,adaptive,irls,twostep,recot,normal,radial,
+     euclidean,bins} [--mesh bunny.obj] [--bins 6]
      [--window 32] [--key k]
      [--attacks "meshlab_laplacian:10;meshlab_twostep:1;smooth:50"]
 
@@ -32,6 +33,23 @@ the unmarked original, attacked the same way, is the control. Ideas:
 - ``adaptive``: after a smoothing fit, each slot weighted by the inverse of the local variance
   of the details over ``--window`` slots on either side (``resample.noise_weights``), since
   what the fit leaves varies strongly over the surface.
+
+Ideas for smoothers the fit knows nothing of (bilateral denoising, MeshLab's depth smoothing,
+two-step smoothing at other settings), each adding templates to the shipped fits:
+
+- ``normal``: the walks' changes projected on the original's area-weighted vertex normals
+  (feature-preserving smoothers move vertices along the normal, Laplacians also across it);
+- ``radial``: the walks' changes projected on the directions from the layout's centre (the
+  centroid of the surface) through each vertex, the rays the mark is read along (a smoother
+  that moves vertices along lines of sight from a point near the centre, such as MeshLab's depth
+  smoothing with its default viewpoint on a mesh centred at the origin, moves them there);
+- ``euclidean``: the changes of 1, 2, 4 and 8 steps of averaging with Gaussian weights over the
+  Euclidean ball of twice ``sigma`` (1 and 2 mean edge lengths), and their normal projections
+  (bilateral denoising averages over such a ball, not over rings of the connectivity);
+- ``bins``: every template of the vertex fit split into ``--bins`` copies, each non-zero only on
+  the vertices of one quantile of the curvature (the normal component of one lazy uniform
+  step), so the fit's coefficients may follow a smoother whose strength depends on the
+  curvature (a feature-preserving one).
 """
 from __future__ import annotations
 
@@ -276,10 +294,83 @@ def use_irls():
     resample.cancel_smoothing, resample.cancel_along_rays = on_vertices, along_rays
 
 
+def _vertex_normals(original, faces):
+    corner_normals = np.cross(original[faces[:, 1]] - original[faces[:, 0]], original[faces[:, 2]] - original[faces[:, 0]])
+    normals = np.zeros_like(original)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], corner_normals)
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+
+
+def _projected(directions, changes):
+    return [directions * np.einsum("ij,ij->i", change, directions)[:, None] for change in changes]
+
+
+def _walk_changes(original, faces):
+    return list(smoothing._smoothings(smoothing.lazy_walks(original, faces), original))
+
+
+def normal_changes(original, faces):
+    return _projected(_vertex_normals(original, faces), _walk_changes(original, faces))
+
+
+def radial_changes(original, faces):
+    from meshmark.layout import _centroid_and_area_vectors  # the layout's centre
+    offsets = original - _centroid_and_area_vectors(original, faces)[0]
+    return _projected(offsets / np.maximum(np.linalg.norm(offsets, axis=1, keepdims=True), 1e-300),
+                      _walk_changes(original, faces))
+
+
+def euclidean_changes(original, faces, sigmas=(1.0, 2.0), steps=(1, 2, 4, 8)):
+    import scipy.spatial
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    mean_edge = float(np.mean(np.linalg.norm(original[edges[:, 0]] - original[edges[:, 1]], axis=1)))
+    tree, normals, out = scipy.spatial.cKDTree(original), _vertex_normals(original, faces), []
+    for sigma in sigmas:
+        pairs = tree.sparse_distance_matrix(tree, 2 * sigma * mean_edge, output_type="coo_matrix").tocsr()
+        pairs.data = np.exp(-0.5 * (pairs.data / (sigma * mean_edge)) ** 2)
+        pairs = pairs + scipy.sparse.identity(len(original), format="csr")
+        average = scipy.sparse.diags(1.0 / np.asarray(pairs.sum(axis=1)).ravel()) @ pairs
+        smoothed = original
+        for count in range(1, max(steps) + 1):
+            smoothed = average @ smoothed
+            if count in steps:
+                out += [smoothed - original] + _projected(normals, [smoothed - original])
+    return out
+
+
+def use_bins(bins):
+    """The vertex fit's templates, each split over ``bins`` curvature quantiles."""
+    shipped_columns, vertex_fit, shipped_remade = _SHIPPED[2], _SHIPPED[0], resample._layout_remade
+    context = {}
+
+    def masks(original):
+        if context.get("of") is not original:
+            faces = context["faces"]
+            change = smoothing.first_step(original, faces, max_vertices=len(original))
+            curvature = np.abs(np.einsum("ij,ij->i", change, _vertex_normals(original, faces)))
+            label = np.searchsorted(np.quantile(curvature, np.linspace(0, 1, bins + 1)[1:-1]), curvature)
+            context.update(of=original, masks=[(label == b).astype(np.float32)[:, None] for b in range(bins)])
+        return context["masks"]
+
+    def columns(walks, original, column):
+        return [t * m for t in shipped_columns(walks, original, column) for m in masks(original)]
+
+    def remade(layout):
+        return [t * m for t in shipped_remade(layout) for m in masks(layout.vertices)]
+
+    def on_vertices(suspect, original, faces, **kw):
+        context["faces"] = faces
+        return vertex_fit(suspect, original, faces, **kw)
+
+    smoothing._smoothing_columns, resample._layout_remade, resample.cancel_smoothing = columns, remade, on_vertices
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--idea", choices=("none", "nonlazy", "regions", "adaptive", "irls", "twostep", "recot",
-                                           "twostep+recot"), default="none")
+                                           "twostep+recot", "normal", "radial", "euclidean", "bins"), default="none")
+    parser.add_argument("--bins", type=int, default=6, help="bins: curvature quantiles")
     parser.add_argument("--ts-thresholds", default="45,60,75", help="twostep: thresholds in degrees, comma-separated")
     parser.add_argument("--ts-steps", type=int, default=4, help="twostep: outer steps (templates after each)")
     parser.add_argument("--window", default="32", help="adaptive: half-widths, comma-separated")
@@ -292,6 +383,8 @@ def main(argv=None):
     {"none": lambda: None, "nonlazy": use_nonlazy, "regions": use_regions, "adaptive": lambda: None, "irls": use_irls,
      "twostep": lambda: use_twostep(tuple(float(t) for t in args.ts_thresholds.split(",")), args.ts_steps),
      "recot": lambda: use_templates(recot_changes),
+     "normal": lambda: use_templates(normal_changes), "radial": lambda: use_templates(radial_changes),
+     "euclidean": lambda: use_templates(euclidean_changes), "bins": lambda: use_bins(args.bins),
      "twostep+recot": lambda: use_templates(lambda o, f: recot_changes(o, f) + [
          c for t in args.ts_thresholds.split(",") for c in _two_step_changes(o, f, float(t), args.ts_steps)])}[args.idea]()
     # The other ideas are read with the detector's own slot weights (its default window).
