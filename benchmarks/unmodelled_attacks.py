@@ -2,7 +2,7 @@
 re-extraction (FuncEvade), each with its own measured distortion.
 
 Run: python benchmarks/unmodelled_attacks.py [--meshes bunny,horse,venus_head] [--groups affine,smoothing,function]
-     [--trials 1] [--csv out.csv] [--level 3] [--sections 50]
+     [--trials 1] [--csv out.csv] [--level 3] [--sections 50] [--fit-regions 8]
 
 Every mesh is watermarked once per trial at MRMS 1e-4 (additive, 64 bits above 12,000 vertices,
 else 16; key "unmodelled trial T"), then each attack runs on the watermarked copy (seed T) and
@@ -16,6 +16,7 @@ Rows go to ``--csv`` as they finish (a rerun skips rows already there) and the M
 is printed at the end. ``--level`` and ``--sections`` set the scheme's analysis level and section
 count (default: the scheme's own); each row records the ones used, and the group ``kept`` holds
 the benchmark attacks a change of them must keep reading (the targets' attacks and others).
+``--fit-regions`` turns on the vertex fit's local coefficients (``DetectorOptions.fit_regions``).
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 import meshmark
-from meshmark import api, attacks, io, metrics
+from meshmark import api, attacks, io, metrics, resample
 
 GROUPS = {
     # Wang et al.'s Laplacian (lambda 0.1, the detector's own uniform operator, so modelled) beside
@@ -94,7 +95,7 @@ def log10(p):
     return -300.0 if p <= 0 else max(-300.0, math.log10(p))
 
 
-def run(meshes, groups, trials, csv_path, mesh_dir, settings):
+def run(meshes, groups, trials, csv_path, mesh_dir, settings, detector=None):
     done = set()
     if csv_path.exists():
         with csv_path.open() as handle:
@@ -129,9 +130,9 @@ def run(meshes, groups, trials, csv_path, mesh_dir, settings):
                     started = time.perf_counter()
                     try:
                         v, f = attacks.apply(spec, marked.vertices, original.faces, seed=trial)
-                        report = meshmark.detect((v, f), original, key, record=marked.record)
+                        report = meshmark.detect((v, f), original, key, record=marked.record, detector=detector)
                         cv, cf = attacks.apply(spec, original.vertices, original.faces, seed=trial)
-                        control = meshmark.detect((cv, cf), original, key, record=marked.record)
+                        control = meshmark.detect((cv, cf), original, key, record=marked.record, detector=detector)
                     except Exception as error:  # a failing attack is a row, not a crash
                         print(f"{name} {spec}: {type(error).__name__}: {error}", flush=True)
                         continue
@@ -191,15 +192,19 @@ def main(argv=None):
     parser.add_argument("--table-only", action="store_true")
     parser.add_argument("--level", type=int, help="the scheme's analysis level (default: its own)")
     parser.add_argument("--sections", type=int, help="the scheme's section count (default: its own)")
+    parser.add_argument("--fit-regions", type=int, default=0,
+                        help="the vertex fit's local coefficients (DetectorOptions.fit_regions; default 0, off)")
     args = parser.parse_args(argv)
     settings = {k: v for k, v in (("level", args.level), ("sections", args.sections)) if v is not None}
     meshes, groups = args.meshes.split(","), args.groups.split(",")
     csv_path = Path(args.csv)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
     print(f"`python benchmarks/unmodelled_attacks.py --meshes {args.meshes} --groups {args.groups} "
-          f"--trials {args.trials}" + "".join(f" --{k} {v}" for k, v in settings.items()) + "`\n")
+          f"--trials {args.trials}" + "".join(f" --{k} {v}" for k, v in settings.items())
+          + (f" --fit-regions {args.fit_regions}" if args.fit_regions else "") + "`\n")
+    detector = resample.DetectorOptions(fit_regions=args.fit_regions) if args.fit_regions else None
     if not args.table_only:
-        run(meshes, groups, args.trials, csv_path, args.mesh_dir, settings)
+        run(meshes, groups, args.trials, csv_path, args.mesh_dir, settings, detector)
     table(csv_path, meshes, groups)
 
 

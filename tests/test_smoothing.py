@@ -319,3 +319,51 @@ def test_weights_on_the_edge_pattern_equal_the_matrix_built_from_its_entries(bum
     assert got.diagonal().tolist() == [0.0] * len(vertices)
     for name in ("indptr", "indices", "data"):
         assert np.array_equal(getattr(got, name), getattr(want, name)), name
+
+
+def test_region_weights_are_a_smooth_partition_of_unity(bumpy):
+    """Each weight is at least 0, all of a vertex's sum to 1, each region is the largest weight
+    somewhere, and the weights change little between neighbours (no hard cut)."""
+    from meshmark.smoothing import region_weights
+
+    vertices, faces = bumpy
+    weights = region_weights(vertices, 8)
+    assert weights.shape == (len(vertices), 8) and np.all(weights >= 0)
+    assert np.allclose(weights.sum(axis=1), 1.0)
+    assert set(np.argmax(weights, axis=1)) == set(range(8))
+    edges = faces[:, [0, 1]]
+    assert np.abs(weights[edges[:, 0]] - weights[edges[:, 1]]).max() < 0.2
+
+
+def test_the_fit_with_local_coefficients_follows_a_smoother_whose_strength_varies_over_the_surface(bumpy):
+    """A Laplacian whose step grows from 0 on one side of the shape to 0.6 on the other is no
+    polynomial of any walk: the global fit leaves far more than the kept mark; fitted with
+    coefficients per region (``regions=8``) it leaves less than half of that."""
+    vertices, faces = bumpy
+    mark = 2e-4 * np.random.default_rng(0).choice([-1.0, 1.0], size=(len(vertices), 1)) * vertices
+    walk = umbrella(len(vertices), faces)
+    step = np.where(vertices[:, :1] > 0.3, 0.6, 0.0) * np.clip(2 * vertices[:, :1], 0, 1)
+
+    def smooth(x):
+        for _ in range(30):
+            x = x + step * (walk @ x - x)
+        return x
+
+    suspect, kept = smooth(vertices + mark), smooth(vertices + mark) - smooth(vertices)
+    left = {}
+    for regions in (0, 8):
+        fit = cancel_smoothing(suspect, vertices, faces, remade=[], two_step=[], regions=regions)
+        assert fit.applied and fit.regions == (regions > 1)
+        left[regions] = np.linalg.norm(fit.vertices - vertices - kept) / np.linalg.norm(kept)
+    assert left[8] < 0.5 * left[0]  # measured: 47 -> 17 times the kept mark
+
+
+def test_local_coefficients_are_off_by_default_and_behind_their_gate(bumpy):
+    """Without ``regions`` nothing changes; with it, a smoothing the global fit explains (Wang's
+    Laplacian) does not reach the regional fit and is fitted exactly as without it."""
+    vertices, faces = bumpy
+    smoothed, _ = attacks.apply("smooth:iterations=10,lam=0.1", vertices, faces)
+    default = cancel_smoothing(smoothed, vertices, faces, remade=[], two_step=[])
+    gated = cancel_smoothing(smoothed, vertices, faces, remade=[], two_step=[], regions=8)
+    assert not default.regions and not gated.regions
+    assert np.array_equal(default.vertices, gated.vertices)

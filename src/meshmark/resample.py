@@ -58,12 +58,18 @@ class DetectorOptions:
         slot bound of MeshLab's cotangent Laplacian (10 steps) went from 1e-5 to 1e-14 on bunny
         and from 1e-22 to 1e-71 on horse, and no smoothing the fit models lost more than 3 % of
         its log10 p (``docs/scheme.md``, "Which operators the detector models").
+    fit_regions : int
+        Regions of the fit on the vertices with local coefficients
+        (:func:`meshmark.smoothing.cancel_smoothing`'s ``regions``); 0, the default, fits global
+        coefficients only (local ones were measured and not adopted: ``docs/scheme.md``, "Local
+        coefficients: measured, not adopted").
     """
 
     cancel_on_vertices: bool = True
     cancel_along_rays: bool = True
     cosine_weight_power: float = 2
     noise_window: int = 16
+    fit_regions: int = 0
 
 
 @dataclass
@@ -153,7 +159,7 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
     if same_connectivity and options.cancel_on_vertices:
         fit = cancel_smoothing(suspect_vertices, layout.vertices, layout.faces, walks=lambda: _layout_walks(layout),
                                step=layout.first_step, remade=lambda: _layout_remade(layout),
-                               two_step=lambda: _layout_two_step(layout))
+                               two_step=lambda: _layout_two_step(layout), regions=options.fit_regions)
         if fit.applied:
             suspect_vertices, cancelled["vertices"], two_step = fit.vertices, fit.explained, fit.two_step
     smoothed = time.perf_counter()

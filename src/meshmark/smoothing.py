@@ -26,7 +26,9 @@ face with the faces sharing a vertex with it that are stored at or before it
 faces by about its own size, and the original's face order is the suspect's. The fit on the
 vertices holds the remade cotangent changes always and the two-step ones when the rest leaves
 much of the change (:data:`TWO_STEP_GATE`); the fit along the rays holds those the fit on the
-vertices held, after it was taken out.
+vertices held, after it was taken out. On request (``regions``), the fit on the vertices is made
+again with local coefficients, each column times each of a few smooth weights over the surface
+(:func:`region_weights`); off by default, measured and not adopted (``docs/scheme.md``).
 """
 from __future__ import annotations
 
@@ -154,6 +156,7 @@ class Cancellation:
     applied: bool
     explained: float
     two_step: bool = False  # whether the fit held :func:`two_step_changes` (see TWO_STEP_GATE)
+    regions: bool = False  # whether the fit had local coefficients (see REGION_GATE)
 
 
 def lazy_walks(vertices, faces):
@@ -221,7 +224,8 @@ def _smoothing_columns(walks, original, column):
     return [values for columns in per_walk for values in columns]
 
 
-def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=True, remade=None, two_step=None):
+def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=True, remade=None, two_step=None,
+                     regions=0):
     """Take the smoothing of the original out of a suspect that shares its connectivity.
 
     Parameters
@@ -247,6 +251,12 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
         :func:`two_step_changes` of the original, more columns of a second fit made only if the
         first (walks and ``remade``) leaves more than :data:`TWO_STEP_GATE` of the change; a
         callable is called only then; None makes them here (then), ``[]`` never fits them.
+    regions : int
+        When more than 1 and the fit (with the two-step columns if made) leaves more than
+        :data:`REGION_GATE` of the change, fit again with local coefficients: every column times
+        each of ``regions`` smooth weights (:func:`region_weights`). Off (0) by default:
+        measured on MeshLab's smoothers, it gains on some and loses on others
+        (``docs/scheme.md``, "Local coefficients: measured, not adopted").
 
     Returns
     -------
@@ -311,6 +321,22 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
             used_two_step = True
     if explained < MIN_EXPLAINED:
         return Cancellation(suspect, False, explained, used_two_step)
+    # Local coefficients (opt-in): every column times each of a few smooth, spatially compact
+    # weights summing to one (:func:`region_weights`), so that a smoother whose strength varies
+    # over the surface is fitted region by region; only when the global fit leaves much of the
+    # change (:data:`REGION_GATE`).
+    if regions > 1 and 1.0 - explained > REGION_GATE:
+        regional = _RegionalFit(original, templates, regions)
+        coefficients = regional.solve(target=deviation)
+        residual = deviation - regional.change(coefficients)
+        explained = 1.0 - float(np.sum(residual**2)) / total
+        if not reweight:
+            return Cancellation(original + residual, True, explained, used_two_step, regions=True)
+        level = _local_level(np.sum(residual**2, axis=1), np.ones(len(original), dtype=bool), walks[0])
+        coefficients = regional.solve(target=deviation, level=level)
+        residual = deviation - regional.change(coefficients)
+        return Cancellation(original + residual, True, 1.0 - float(np.sum(residual**2)) / total, used_two_step,
+                            regions=True)
     if not reweight:
         return Cancellation(original + residual, True, explained, used_two_step)
     # An operator outside the family leaves far more where it moved the surface most (curved
@@ -321,6 +347,124 @@ def cancel_smoothing(suspect, original, faces, walks=None, step=None, reweight=T
     coefficients, *_ = np.linalg.lstsq(design * root[:, None], target * root, rcond=None)
     residual = deviation - _vertex_change(coefficients, original, templates)
     return Cancellation(original + residual, True, 1.0 - float(np.sum(residual**2)) / total, used_two_step)
+
+
+# The fit with local coefficients (cancel_smoothing's ``regions``, off by default): made only when
+# the global fit leaves more than REGION_GATE of the change, on an even stride of at most
+# REGION_VERTICES vertices.
+REGION_GATE = 0.3
+REGION_VERTICES = 25_000
+# Rows of the regional design made at a time (its normal equations are summed chunk by chunk).
+REGION_CHUNK = 4096
+
+
+def region_weights(vertices, count, sample=20_000, iterations=10):
+    """``count`` smooth weights on the vertices, each spatially compact, summing to one at every
+    vertex: normalised Gaussians about k-means centres of the vertex positions (deterministic:
+    farthest-point starts from the vertex nearest the centroid, then Lloyd steps, on an even
+    stride of at most ``sample`` vertices), of width half the mean distance between nearest
+    centres. A smooth partition of unity leaves no step at a region's border, as hard cuts do.
+
+    Returns
+    -------
+    (n, count) float array
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> points = np.random.default_rng(0).normal(size=(500, 3))
+    >>> weights = region_weights(points, 4)
+    >>> weights.shape, bool(np.allclose(weights.sum(axis=1), 1.0))
+    ((500, 4), True)
+    """
+    points = np.asarray(vertices, dtype=float)
+    count = max(1, min(int(count), len(points)))
+    chosen = points[:: max(1, -(-len(points) // sample))]
+    first = int(np.argmin(np.sum((chosen - chosen.mean(axis=0)) ** 2, axis=1)))
+    centres = [chosen[first]]
+    nearest = np.sum((chosen - centres[0]) ** 2, axis=1)
+    while len(centres) < count:
+        centres.append(chosen[int(np.argmax(nearest))])
+        nearest = np.minimum(nearest, np.sum((chosen - centres[-1]) ** 2, axis=1))
+    centres = np.array(centres)
+    for _ in range(iterations):
+        label = np.argmin(_squared_distances(chosen, centres), axis=1)
+        for k in range(count):
+            if np.any(label == k):
+                centres[k] = chosen[label == k].mean(axis=0)
+    if count == 1:
+        return np.ones((len(points), 1))
+    gaps = np.sqrt(_squared_distances(centres, centres))
+    np.fill_diagonal(gaps, np.inf)
+    width = 0.5 * float(np.mean(gaps.min(axis=1)))
+    squared = _squared_distances(points, centres)
+    weights = np.exp(-(squared - squared.min(axis=1, keepdims=True)) / (2.0 * max(width, 1e-300) ** 2))
+    return weights / weights.sum(axis=1, keepdims=True)
+
+
+def _squared_distances(points, centres):
+    return np.maximum(np.sum(points**2, axis=1)[:, None] - 2.0 * points @ centres.T + np.sum(centres**2, axis=1)[None],
+                      0.0)
+
+
+class _RegionalFit:
+    """The least-squares fit of :func:`cancel_smoothing` with local coefficients: each column of
+    the global fit (the original, the smoothings in ``templates``, three translations) times each
+    of :func:`region_weights`, so ``regions * (4 + len(templates))`` coefficients shared by x, y
+    and z. The normal equations are summed over chunks of an even stride of the vertices (no
+    design held whole: a million-vertex mesh's would take gigabytes) and solved by least squares
+    (tiny directions of near-collinear columns cut off); the fitted change is made per column as
+    a per-vertex coefficient field, ``weights @ coefficients``."""
+
+    def __init__(self, original, templates, regions):
+        self._original = original
+        self._templates = templates
+        self._weights = region_weights(original, regions)
+        self._rows = np.arange(0, len(original), max(1, -(-len(original) // REGION_VERTICES)))
+
+    def _columns(self, rows):
+        """(len(rows), 3) blocks of the unweighted columns, in coefficient order."""
+        translation = np.zeros((len(rows), 3))
+        columns = [self._original[rows]] + [np.asarray(t[rows], dtype=float) for t in self._templates]
+        for axis in range(3):
+            unit = translation.copy()
+            unit[:, axis] = 1.0
+            columns.append(unit)
+        yield from columns
+
+    def solve(self, target, level=None):
+        """Coefficients fitting ``target`` (the suspect's deviation; the original's own column
+        absorbs its ``+ original``), rows weighted as :func:`_row_weights` of ``level`` if given;
+        coefficient ``i * regions + r`` is column ``i``'s in region ``r``."""
+        regions = self._weights.shape[1]
+        size = regions * (4 + len(self._templates))
+        gram, moments = np.zeros((size, size)), np.zeros(size)
+        root_all = None if level is None else _row_weights(level[self._rows])
+        for start in range(0, len(self._rows), REGION_CHUNK):
+            rows = self._rows[start : start + REGION_CHUNK]
+            columns = np.stack(list(self._columns(rows)), axis=2)  # (rows, 3, columns)
+            values = target[rows] + self._original[rows]
+            if root_all is not None:
+                root = root_all[start : start + REGION_CHUNK][:, None]
+                columns, values = columns * root[:, :, None], values * root
+            design = (columns[:, :, :, None] * self._weights[rows][:, None, None, :]).reshape(3 * len(rows), size)
+            gram += design.T @ design
+            moments += design.T @ values.ravel()
+        scale = np.sqrt(np.where(np.diag(gram) > 0, np.diag(gram), 1.0))
+        solution, *_ = np.linalg.lstsq(gram / np.outer(scale, scale), moments / scale, rcond=1e-12)
+        return solution / scale
+
+    def change(self, coefficients):
+        """The fitted smoothing minus the original, on every vertex."""
+        regions = self._weights.shape[1]
+        fitted = np.zeros_like(self._original)
+        everything = np.arange(len(self._original))
+        index = 0
+        for part in self._columns(everything):
+            field = self._weights @ coefficients[index : index + regions]
+            fitted += field[:, None] * part
+            index += regions
+        return fitted - self._original
 
 
 def remade_cotangent_changes(vertices, faces, steps=REMADE_STEPS):
