@@ -24,7 +24,7 @@ from .geometry import boundary_vertices, dot, same_array
 from .rays import Surface
 from ._threads import lower_priority, on_threads
 from .smoothing import (POWERS, RAY_DEPTHS, cancel_along_rays, cancel_smoothing, depth_count, fields_context,
-                        lazy_walks, radial_changes, ray_fields, remade_cotangent_changes, two_step_changes)
+                        lazy_walks, ray_fields, remade_cotangent_changes, two_step_changes)
 
 # A vertex is read only if its ray meets its own triangle fan on the original, at an angle
 # with |cos(ray, normal)| at least this (silhouettes seen from the centre cannot be read).
@@ -166,11 +166,8 @@ def resample(suspect_vertices, suspect_faces, layout, peak, options=DetectorOpti
             ahead.set()
     # The two-step smoother's output depends on the face order: its columns in the suspect's, made
     # (once) only if a fit asks for them.
-    order_columns = (lambda: _layout_two_step(layout)) if same_order else _Once().get_later(
+    two_step_columns = (lambda: _layout_two_step(layout)) if same_order else _Once().get_later(
         "two_step", lambda: two_step_changes(layout.vertices, suspect_faces))
-    # With them, as cheap as the walks' powers, the moves along the rays alone (smoothing along
-    # lines of sight from near the centre), which no full-vector change of the original follows.
-    two_step_columns = lambda: order_columns() + _layout_radial(layout)  # noqa: E731
     # Smoothing moves the original far more than the mark: what a fit of the original's own
     # smoothings explains is taken out, exactly on the vertices when the suspect keeps the
     # connectivity, else along the rays after resampling (shares of the change, by stage).
@@ -314,11 +311,6 @@ def _layout_two_step(layout):
     """The layout's :func:`meshmark.smoothing.two_step_changes`, made once whichever thread asks
     first (the others wait)."""
     return _made_once(layout).get("two_step", lambda: two_step_changes(layout.vertices, layout.faces))
-
-
-def _layout_radial(layout):
-    """The layout's :func:`meshmark.smoothing.radial_changes` on its own rays, made once."""
-    return _made_once(layout).get("radial", lambda: radial_changes(_layout_walks(layout), layout.vertices, layout.rays))
 
 
 def _layout_triangles(layout):

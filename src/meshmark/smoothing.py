@@ -1172,24 +1172,3 @@ def _ray_field(displacement, rays, normals):
     """The change of the distance along each ray that a displacement of the surface makes."""
     return np.einsum("ij,ij->i", displacement, _along(rays, normals))
 
-
-def radial_changes(walks, original, rays):
-    """The change of each power in :data:`POWERS` of each walk (:func:`lazy_walks`) projected on
-    ``rays``, the unit directions from the layout's centre through each vertex (float32, as the
-    fit holds its columns): the moves of a smoother that may move vertices only along lines of
-    sight from near the centre (MeshLab's depth smoothing seen from the origin of a mesh centred
-    there), along the very rays the mark is read on, where no full-vector change follows them.
-
-    Examples
-    --------
-    >>> import trimesh
-    >>> sphere = trimesh.creation.icosphere(subdivisions=2)
-    >>> bumpy = sphere.vertices * (1 + 0.05 * np.sin(5 * sphere.vertices[:, :1]))
-    >>> rays = bumpy / np.linalg.norm(bumpy, axis=1, keepdims=True)
-    >>> changes = radial_changes(lazy_walks(bumpy, sphere.faces), bumpy, rays)
-    >>> len(changes), changes[0].dtype, bool(np.allclose(np.cross(changes[3], rays), 0, atol=1e-6))
-    (24, dtype('float32'), True)
-    """
-    rays = np.asarray(rays, dtype=float)
-    return [(rays * np.einsum("ij,ij->i", change, rays)[:, None]).astype(np.float32)
-            for change in _smoothings(walks, np.asarray(original, dtype=float))]
