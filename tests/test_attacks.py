@@ -361,8 +361,9 @@ def test_affine_is_the_map_its_singular_values_and_reflection_say():
     assert trimesh.Trimesh(mirrored, mirrored_faces, process=False).volume > 0
 
 
-@pytest.mark.parametrize("spec", ["meshlab_laplacian:10", "meshlab_taubin"])
-def test_meshlab_linear_smoothers_reduce_roughness_and_keep_connectivity(spec):
+@pytest.mark.parametrize("spec", ["meshlab_laplacian:10", "meshlab_taubin", "meshlab_hc_laplacian:3",
+                                  "meshlab_scale_laplacian"])
+def test_meshlab_laplacian_like_smoothers_reduce_roughness_and_keep_connectivity(spec):
     vertices, faces = sphere(4)
     noisy, _ = attacks.apply("noise:0.01", vertices, faces, seed=1)
     smoothed, smoothed_faces = attacks.apply(spec, noisy, faces)
@@ -411,15 +412,6 @@ def test_bilateral_denoising_flattens_the_noisy_faces_of_a_box_and_keeps_its_edg
     assert off_the_planes(denoised) < 0.7 * off_the_planes(noisy)
     laplacian, _ = attacks.apply("smooth:iterations=10,lam=0.5", noisy, faces)
     assert corner_pull(denoised) < 0.5 * corner_pull(laplacian)
-
-
-@pytest.mark.parametrize("spec", ["meshlab_hc_laplacian:3", "meshlab_scale_laplacian"])
-def test_meshlab_hc_and_scale_dependent_laplacians_reduce_roughness_and_keep_connectivity(spec):
-    vertices, faces = sphere(4)
-    noisy, _ = attacks.apply("noise:0.01", vertices, faces, seed=1)
-    smoothed, smoothed_faces = attacks.apply(spec, noisy, faces)
-    assert np.array_equal(smoothed_faces, faces)
-    assert roughness(smoothed) < 0.7 * roughness(noisy)
 
 
 def test_meshlab_hc_laplacian_is_not_the_plain_laplacian():
