@@ -424,13 +424,12 @@ class _RegionalFit:
 
     def _columns(self, rows):
         """(len(rows), 3) blocks of the unweighted columns, in coefficient order."""
-        translation = np.zeros((len(rows), 3))
         columns = [self._original[rows]] + [np.asarray(t[rows], dtype=float) for t in self._templates]
         for axis in range(3):
-            unit = translation.copy()
+            unit = np.zeros((len(rows), 3))
             unit[:, axis] = 1.0
             columns.append(unit)
-        yield from columns
+        return columns
 
     def solve(self, target, level=None):
         """Coefficients fitting ``target`` (the suspect's deviation; the original's own column
@@ -442,7 +441,7 @@ class _RegionalFit:
         root_all = None if level is None else _row_weights(level[self._rows])
         for start in range(0, len(self._rows), REGION_CHUNK):
             rows = self._rows[start : start + REGION_CHUNK]
-            columns = np.stack(list(self._columns(rows)), axis=2)  # (rows, 3, columns)
+            columns = np.stack(self._columns(rows), axis=2)  # (rows, 3, columns)
             values = target[rows] + self._original[rows]
             if root_all is not None:
                 root = root_all[start : start + REGION_CHUNK][:, None]
@@ -1171,4 +1170,3 @@ def _along(rays, normals):
 def _ray_field(displacement, rays, normals):
     """The change of the distance along each ray that a displacement of the surface makes."""
     return np.einsum("ij,ij->i", displacement, _along(rays, normals))
-
